@@ -1,9 +1,11 @@
 """What Ray costs per ES generation: one generation's population evaluated in-process (`EvoControl.evaluate_slice`
-over the whole population, the default `evaluate`) and through an ESWorkerPool of 1 and of 2 workers, on the same
-inputs. The three are timed in turn, `--repeats` times, on a warm local Ray; medians are compared, and the fitness
-must be bitwise the same in all three.
+over the whole population, the default `evaluate`) and through ESWorkerPools of `--workers` sizes (1 and 2 by
+default), on the same inputs. All are timed in turn, `--repeats` times, on a warm local Ray; medians are compared,
+and the fitness must be bitwise the same in all. Scaling efficiency of n workers = t(1 worker) / (n * t(n workers)).
 
-    python benchmarks/ray_overhead.py [--repeats 7] [--set es.pop_size=64 ...]
+    python benchmarks/ray_overhead.py [--repeats 7] [--workers 1 2 4 8] [--set es.pop_size=64 ...]
+
+On a GPU host, JAX_PLATFORMS=cpu measures CPU workers (the workers inherit the platform choice).
 
 Prints a table and writes benchmarks/results/ray_overhead-<device>.json. The state is the initial one moved to
 section 1's ES phase (alpha = 1 - 1/K), so the fitness depends on every member's parameters.
@@ -61,6 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "tiny.yaml"))
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
 
@@ -74,8 +77,9 @@ def main(argv=None) -> int:
     # Ray runs workers at nice 15 (its own services stay responsive); on a shared machine that would time the
     # neighbours, not Ray, so the workers here run at the driver's priority.
     os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(num_cpus=max(3, os.cpu_count()), include_dashboard=False)  # both pools at once: 3 workers
-    pools = {n: ESWorkerPool(cfg, workers=n) for n in (1, 2)}
+    sizes = sorted(set(args.workers))
+    ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
+    pools = {n: ESWorkerPool(cfg, workers=n) for n in sizes}
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
     runners.update({f"ray, {n} worker{'s' * (n > 1)}": p.evaluate for n, p in pools.items()})
     try:
@@ -92,7 +96,7 @@ def main(argv=None) -> int:
                 dt, out = timed(fn, inputs)
                 times[name].append(dt)
                 same &= bool(np.array_equal(out, reference))
-        moved = pools[2].metrics()
+        moved = pools[sizes[-1]].metrics()
     finally:
         for p in pools.values():
             p.close()
@@ -101,6 +105,12 @@ def main(argv=None) -> int:
     base = statistics.median(times["in-process"])
     rows = {name: {"median_s": statistics.median(t), "min_s": min(t), "times_s": t,
                    "vs_in_process": statistics.median(t) / base} for name, t in times.items()}
+    one = statistics.median(times[next(k for k in runners if k.startswith("ray, 1 "))]) if 1 in pools else None
+    for n in sizes:
+        row = rows[f"ray, {n} worker{'s' * (n > 1)}"]
+        row["workers"] = n
+        if one is not None:
+            row["scaling_efficiency"] = one / (n * row["median_s"])
     result = {
         "device": device_name(),
         "cpu_model": cpu_model(),
@@ -117,21 +127,24 @@ def main(argv=None) -> int:
         "env_steps_per_generation": pop * cfg.es.rollouts * cfg.control.episode_steps,
         "repeats": args.repeats,
         "bitwise_equal": same,
-        "bytes_to_workers_2": moved["bytes_to_workers"],
-        "bytes_from_workers_2": moved["bytes_from_workers"],
+        "jax_platform": jax.default_backend(),
+        "workers": sizes,
+        f"bytes_to_workers_{sizes[-1]}": moved["bytes_to_workers"],
+        f"bytes_from_workers_{sizes[-1]}": moved["bytes_from_workers"],
         "results": rows,
     }
 
     print(f"one ES generation: pop {pop} x {cfg.es.rollouts} rollouts x {cfg.control.episode_steps} steps, "
           f"chunk {cfg.es.chunk}, {result['device']}, {os.cpu_count()} CPUs, load {result['load_average'][0]:.1f}")
-    print(f"{'':<18}{'median s':>10}{'min s':>10}{'vs in-process':>15}")
+    print(f"{'':<18}{'median s':>10}{'min s':>10}{'vs in-process':>15}{'scaling eff.':>14}")
     for name, r in rows.items():
-        print(f"{name:<18}{r['median_s']:>10.3f}{r['min_s']:>10.3f}{r['vs_in_process']:>14.2f}x")
-    print(f"fitness bitwise equal: {same}; 2 workers moved {moved['bytes_to_workers']} B out, "
+        eff = f"{r['scaling_efficiency']:>13.2f}" if "scaling_efficiency" in r else ""
+        print(f"{name:<18}{r['median_s']:>10.3f}{r['min_s']:>10.3f}{r['vs_in_process']:>14.2f}x{eff}")
+    print(f"fitness bitwise equal: {same}; {sizes[-1]} workers moved {moved['bytes_to_workers']} B out, "
           f"{moved['bytes_from_workers']} B back per generation")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"ray_overhead-{result['device']}.json"
+    path = out / f"ray_overhead-{result['device']}{'-' + '-'.join(map(str, sizes)) + 'w' if sizes != [1, 2] else ''}.json"
     path.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {path}")
     return 0 if same else 1

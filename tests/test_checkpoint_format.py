@@ -165,7 +165,7 @@ def test_beta_flat_order_is_the_documented_one(variant):
         np.testing.assert_array_equal(kernel, np.asarray(params[f"Dense_{k}"]["kernel"]))
         np.testing.assert_array_equal(bias, np.asarray(params[f"Dense_{k}"]["bias"]))
     x = np.linspace(-1, 1, net.input_size)
-    np.testing.assert_allclose(rc.mlp(layers, x), np.asarray(net.raw(flat, jnp.asarray(x))), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(rc.mlp(layers, x), np.asarray(net.raw(net.unravel(flat), jnp.asarray(x))), rtol=1e-5, atol=1e-6)
 
 
 def test_safety_contact_force_matches_mjx():

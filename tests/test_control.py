@@ -269,11 +269,11 @@ def test_table2_observation_and_output_sizes(env_name, obs_size, env_obs_sizes, 
         # shapes only, abstractly: eager flax init/apply would compile every op of every variant
         flat = jax.eval_shape(net.init_flat, jax.random.PRNGKey(i))
         assert flat.shape == (net.num_params,) and flat.dtype == jnp.float32
-        out = jax.eval_shape(net.raw, flat, obs)
+        out = jax.eval_shape(lambda f, o: net.raw(net.unravel(f), o), flat, obs)
         n_out = EXPECTED_SIZES[variant][1] * n
         assert out.shape == (n_out,), variant
         assert net.output_kind == ("gains" if variant == "learned_gains" else "torque")
-        assert jax.eval_shape(net.command, flat, obs, e, edot).shape == (n,), variant
+        assert jax.eval_shape(lambda f: net.command(net.unravel(f), obs, e, edot), flat).shape == (n,), variant
         assert net.base_law == ("delta" if variant == "delta_position" else "position")
 
 
@@ -327,10 +327,10 @@ def test_learned_gains_large_params_keep_commands_in_ctrl_range(beta_bls, beta_t
     flat = 50.0 * net.init_flat(jax.random.PRNGKey(11))
     # the scaled network really produces extreme gains
     obs = jnp.asarray([1.0, -2.0, 0.1, 0.0, 0.3, 1.0, -2.0, 0.5])
-    kp, kd = net.gains(net.raw(flat, obs))
+    kp, kd = net.gains(net.raw(net.unravel(flat), obs))
     assert np.all(np.isfinite(np.asarray(kp))) and np.all(np.asarray(kp) > 0) and np.all(np.asarray(kd) > 0)
     for e, edot in ((1e3, 1e3), (-1e3, -1e3), (0.0, 0.0)):
-        u = net.command(flat, obs, jnp.asarray([e]), jnp.asarray([edot]))
+        u = net.command(net.unravel(flat), obs, jnp.asarray([e]), jnp.asarray([edot]))
         assert np.all(np.isfinite(np.asarray(u))) and np.all(np.abs(np.asarray(u)) <= 1.0)
     # and through a whole rollout driven by beta_NN alone
     tr = jax.device_get(beta_traces["learned_gains"](bl.gains.kp, bl.gains.kd, keys, _action(TARGET), flat, jnp.float32(0.0)))

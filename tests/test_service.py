@@ -152,6 +152,8 @@ def test_workers_flag_and_actor_env():
     assert cpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == gpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
     assert "--xla_cpu_multi_thread_eigen=false" in cpu["XLA_FLAGS"].split()
     assert "--xla_gpu_deterministic_ops=true" in gpu["XLA_FLAGS"].split()
+    # A worker without a GPU reservation must not touch a GPU node's GPU.
+    assert cpu["JAX_PLATFORMS"] == "cpu" and "JAX_PLATFORMS" not in gpu
 
 
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):

@@ -32,7 +32,7 @@ from evoctl.envs.base import ControlEnv
 class BetaParams:
     """The low-level controller's learnable part: beta_NN's flat parameters and the blend weight alpha."""
 
-    flat: jax.Array  # (D,) float32; empty when the controller has no network
+    flat: jax.Array  # (D,) float32, empty when there is no network; inside a rollout, the unravelled layers
     alpha: jax.Array  # scalar float32
 
 
@@ -71,9 +71,16 @@ class BiLevel:
         state = self.env.reset(key)
         return Carry(state, pd.init_memory(self.env.joint_pos(state)), jnp.zeros((), jnp.int32))
 
+    def unravel(self, beta: BetaParams) -> BetaParams:
+        """beta with its network's parameters as layer matrices (done once, outside the low-level loop)."""
+        if self.beta is None or not isinstance(beta.flat, jax.Array):
+            return beta
+        return beta.replace(flat=self.beta.unravel(beta.flat))
+
     def high_level_step(self, carry: Carry, action: jax.Array, beta: BetaParams, record: bool = False):
         """Run G low-level steps under one high-level action. Returns (carry, summed reward, per-step trace)."""
         env, joints = self.env, self.env.joints
+        beta = self.unravel(beta)
         memory = pd.new_high_level_action(carry.memory, env.joint_pos(carry.env_state))
         target = pd.decode(self.law, action, joints, self.max_velocity, memory)
 
@@ -103,6 +110,7 @@ class BiLevel:
     def _episode(self, key, policy: Callable, policy_params, beta: BetaParams, record: bool):
         k_reset, k_act = jax.random.split(key)
         carry = self.init(k_reset)
+        beta = self.unravel(beta)
 
         def step(c, k):
             obs = c.env_state.obs

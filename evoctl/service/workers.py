@@ -87,13 +87,16 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
 
     Several JAX processes share a GPU or a host: no preallocation of GPU memory; on CPU, one Eigen thread per
     process, so N actors on N cores do not spin N thread pools each; on GPU, deterministic reductions, for the
-    same bits on any worker. The driver's persistent compilation cache, if any, is shared."""
+    same bits on any worker; a worker that reserved no GPU runs JAX on the CPU even on a GPU node (else it would
+    take GPU memory Ray gave to others). The driver's persistent compilation cache, if any, is shared."""
     flags = os.environ.get("XLA_FLAGS", "").split()
     if gpu:
         flags.append("--xla_gpu_deterministic_ops=true")
     elif single_thread:
         flags.append("--xla_cpu_multi_thread_eigen=false")
     env = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false", "XLA_FLAGS": " ".join(flags)}
+    if not gpu:
+        env["JAX_PLATFORMS"] = "cpu"
     cache = jax.config.jax_compilation_cache_dir
     if cache:
         env["JAX_COMPILATION_CACHE_DIR"] = cache

@@ -1,13 +1,16 @@
 <!-- Reacher 1D, appendix E.2 of the EvoControl paper. Typos fixed: <mujoCo> -> <mujoco>, ctrllrange -> ctrlrange,
      light diffuse given three components, sideE given a non-degenerate fromto (it was a zero-length capsule),
-     root fromto given its sixth coordinate. -->
+     root fromto given its sixth coordinate.
+     Added: ls_iterations="4". MJX runs its line search as a fixed-length scan (no early exit under vmap), so the
+     default 50 iterations cost about half of every step on a GPU; this model's line search converges in at most
+     2, and trajectories with 4 are bitwise those with 50 (tests/test_envs.py checks it). -->
 <mujoco model="reacher_1d">
   <compiler angle="radian" inertiafromgeom="true"/>
   <default>
     <joint armature="1" damping="1.0" limited="true"/>
     <geom conaffinity="0" contype="0" friction="1 0.1 0.1" rgba="0.4 0.33 0.26 1.0"/>
   </default>
-  <option gravity="0 0 0" timestep="0.002"/>
+  <option gravity="0 0 0" timestep="0.002" ls_iterations="4"/>
   <custom>
     <!-- brax custom params -->
     <numeric data="0 0.1 -0.1" name="init_qpos"/>
