@@ -1,7 +1,8 @@
 """evoctl train | resume | eval | report | envs.
 
 Bad input (unknown keys or values, wrong types, missing files, a non-empty run directory) ends with one line on
-stderr naming the field and exit status 2, never a traceback.
+stderr naming the field and exit status 2, never a traceback. A cluster that cannot be reached or loses every
+worker ends the same way with status 1; no run directory is created before the cluster answers.
 """
 
 from __future__ import annotations
@@ -86,13 +87,16 @@ def _progress_bar(total: int):
                     TextColumn("eta"), TimeRemainingColumn(), transient=False)
 
 
-def _train_loop(run, state, args) -> int:
+def _train_loop(cfg, args, open_run) -> int:
+    """Start the evaluator (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
+    be reached leaves no run directory behind."""
     from evoctl.service.launch import evaluator_for
 
-    ec = run.ec
-    total = ec.units_total
-    evaluate, extra, close = evaluator_for(run.cfg, args)
+    evaluate, extra, close = evaluator_for(cfg, args)
     try:
+        run, state = open_run()
+        ec = run.ec
+        total = ec.units_total
         with _progress_bar(total) as bar:
             start = ec.progress(state)["units_done"] if state is not None else 0
             task = bar.add_task("starting", total=total, completed=start)
@@ -124,9 +128,14 @@ def cmd_train(args) -> int:
     cfg = load_config(args.config, args.overrides, args.seed)
     run_dir = args.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}" +
                                           (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + f"-s{cfg.seed}")
-    run = Run.create(run_dir, cfg)
-    print(f"run directory: {run.dir}")
-    return _train_loop(run, None, args)
+    Run.check_new(run_dir)  # before any cluster is started
+
+    def create():
+        run = Run.create(run_dir, cfg)
+        print(f"run directory: {run.dir}")
+        return run, None
+
+    return _train_loop(cfg, args, create)
 
 
 def _open_run(run_dir):
@@ -148,7 +157,7 @@ def cmd_resume(args) -> int:
     else:
         info = run.ec.progress(state)
         print(f"resuming {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
-    return _train_loop(run, state, args)
+    return _train_loop(run.cfg, args, lambda: (run, state))
 
 
 def cmd_eval(args) -> int:

@@ -54,11 +54,17 @@ class Run:
         self.wall_before = 0.0  # wall time of earlier sessions of this run (resume)
 
     # --- starting and resuming ----------------------------------------------------------------------------------
-    @classmethod
-    def create(cls, run_dir: str | Path, cfg: Config) -> "Run":
+    @staticmethod
+    def check_new(run_dir: str | Path) -> Path:
+        """The run directory a new run may use (absent or empty), else RunDirError; creates nothing."""
         d = Path(run_dir)
         if d.exists() and any(d.iterdir()):
             raise RunDirError(f"{d}: run directory is not empty; use `evoctl resume {d}` or choose another --run-dir")
+        return d
+
+    @classmethod
+    def create(cls, run_dir: str | Path, cfg: Config) -> "Run":
+        d = cls.check_new(run_dir)
         d.mkdir(parents=True, exist_ok=True)
         (d / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
         return cls(d, cfg)

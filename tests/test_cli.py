@@ -42,6 +42,19 @@ def test_bad_config_values_exit_2_with_one_line(tmp_path, capsys, args, field):
     assert not run_dir.exists(), "a rejected config must not leave a run directory behind"
 
 
+def test_unreachable_cluster_exits_1_and_leaves_no_run_dir(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        nobody = f"127.0.0.1:{s.getsockname()[1]}"
+    run_dir = tmp_path / "run"
+    assert main(["train", TINY, "--run-dir", str(run_dir), "--address", nobody]) == 1  # not bad input: a service error
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"cannot reach Ray at {nobody}" in err, err
+    assert not run_dir.exists(), "a cluster that cannot be reached must not leave a run directory behind"
+
+
 def test_missing_and_empty_config_files(tmp_path, capsys):
     assert main(["train", str(tmp_path / "nope.yaml")]) == 2
     assert "no such config file" in capsys.readouterr().err
