@@ -1,7 +1,8 @@
 """Train and evaluate the methods of the paper's Table 4 (safety_reacher) and Table 5 (reacher1d, Kp sweep).
 
     python benchmarks/reproduce.py --budget paper|reduced [--table 4|5|all] [--seeds 0 1 2]
-                                   [--only NAME ...] [--time-limit SECONDS] [--out benchmarks/results]
+                                   [--only NAME ...] [--kp 0.001 1 ...] [--time-limit SECONDS]
+                                   [--out benchmarks/results]
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
@@ -50,7 +51,7 @@ TABLE5_KP = [1.0, 0.001, 0.1, 10.0]
 KP_FREE = {"torque_lf", "torque_hf", "random"}  # no PD term: one run serves every Kp column
 
 
-def plan(table: str, seeds: list[int], only: list[str] | None):
+def plan(table: str, seeds: list[int], only: list[str] | None, kps: list[float] | None = None):
     jobs = []
     for seed in seeds:
         for name, ov in METHODS:
@@ -59,7 +60,7 @@ def plan(table: str, seeds: list[int], only: list[str] | None):
             if table in ("4", "all"):
                 jobs.append((f"t4-safety_reacher-{name}-s{seed}", ["env=safety_reacher", *ov, f"seed={seed}"]))
             if table in ("5", "all"):
-                for kp in TABLE5_KP if name not in KP_FREE else [1.0]:
+                for kp in (kps or TABLE5_KP) if name not in KP_FREE else [1.0]:
                     jobs.append((f"t5-reacher1d-kp{kp:g}-{name}-s{seed}",
                                  ["env=reacher1d", *ov, f"control.kp={kp}", f"seed={seed}"]))
     # Seed-major within priority: every method's first seed before any second seed.
@@ -77,6 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--table", choices=["4", "5", "all"], default="all")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
     ap.add_argument("--time-limit", type=float, default=None, help="stop starting new runs after this many seconds")
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("--runs-dir", default=None, help="where run directories go (default OUT/runs-<budget>)")
@@ -89,7 +91,7 @@ def main(argv=None) -> int:
     log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
     start = time.monotonic()
     done_dirs = []
-    for name, overrides in plan(args.table, args.seeds, args.only):
+    for name, overrides in plan(args.table, args.seeds, args.only, args.kp):
         if args.time_limit is not None and time.monotonic() - start > args.time_limit:
             print(f"time limit reached; not started: {name}", flush=True)
             continue
