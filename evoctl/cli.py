@@ -190,6 +190,27 @@ def cmd_report(args) -> int:
     return 0
 
 
+def use_compilation_cache(environ=os.environ, config=None) -> str | None:
+    """Turn on JAX's persistent compilation cache for the CLI, so a second run of a config skips compiling (45 s of
+    a 2 min 18 s paper-budget run on an H100, benchmarks/results/NOTES.md). A cache already configured (e.g. by
+    JAX_COMPILATION_CACHE_DIR) is kept; EVOCTL_COMPILATION_CACHE=off leaves it off; else
+    $XDG_CACHE_HOME/evoctl/jax (~/.cache/evoctl/jax). Ray workers inherit it (service.workers.actor_env).
+    `config` is jax.config unless a test passes a stand-in."""
+    if config is None:
+        import jax
+
+        config = jax.config
+    if config.jax_compilation_cache_dir:
+        return config.jax_compilation_cache_dir
+    if environ.get("EVOCTL_COMPILATION_CACHE", "").lower() in ("off", "0", "false", "no"):
+        return None
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(base, "evoctl", "jax")
+    config.update("jax_compilation_cache_dir", path)
+    config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 COMMANDS = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "report": cmd_report, "envs": cmd_envs}
 
 
@@ -200,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     from evoctl.service.launch import ServiceError
     from evoctl.training import RunDirError
 
+    if args.command in ("train", "resume", "eval", "report"):
+        use_compilation_cache()
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, RunDirError, UsageError, CheckpointError) as err:

@@ -12,10 +12,9 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_platforms", "cpu")
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.environ.get("EVOCTL_JAX_CACHE", os.path.join(tempfile.gettempdir(), "evoctl-jax-cache")),
-)
+_CACHE = os.environ.get("EVOCTL_JAX_CACHE", os.path.join(tempfile.gettempdir(), "evoctl-jax-cache"))
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)  # `evoctl` subprocesses use it, not ~/.cache
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 

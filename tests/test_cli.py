@@ -55,6 +55,27 @@ def test_unreachable_cluster_exits_1_and_leaves_no_run_dir(tmp_path, capsys):
     assert not run_dir.exists(), "a cluster that cannot be reached must not leave a run directory behind"
 
 
+def test_compilation_cache_default_respects_existing_and_off(tmp_path):
+    import jax
+
+    from evoctl.cli import use_compilation_cache
+
+    configured = jax.config.jax_compilation_cache_dir
+    assert configured and use_compilation_cache({}) == configured  # the test session's cache is kept
+
+    class FreshConfig:  # a process where nothing configured a cache
+        jax_compilation_cache_dir = None
+        updates = []
+
+        def update(self, key, value):
+            self.updates.append((key, value))
+
+    fresh = FreshConfig()
+    assert use_compilation_cache({"EVOCTL_COMPILATION_CACHE": "off"}, fresh) is None and fresh.updates == []
+    path = use_compilation_cache({"XDG_CACHE_HOME": str(tmp_path)}, fresh)
+    assert path == str(tmp_path / "evoctl" / "jax") and ("jax_compilation_cache_dir", path) in fresh.updates
+
+
 def test_missing_and_empty_config_files(tmp_path, capsys):
     assert main(["train", str(tmp_path / "nope.yaml")]) == 2
     assert "no such config file" in capsys.readouterr().err
