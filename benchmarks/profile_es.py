@@ -35,7 +35,7 @@ from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from throughput import device_name, timed  # noqa: E402
+from throughput import device_name, timed, write_result  # noqa: E402
 
 
 class TreeBetaNet(BetaNet):
@@ -135,11 +135,7 @@ def main(argv=None) -> int:
             print(f"  trace: {t['launches']} launches of {t['kernels']} kernels, {t['device_busy_us'] / 1e6:.3f} s busy")
             for row in t["top"][:12]:
                 print(f"    {row['share']:6.1%} {row['launches']:7d}x  {row['name']}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"profile_es-{result['device']}.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    write_result(args.out, "profile_es", result)
     return 0
 
 

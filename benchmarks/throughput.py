@@ -49,6 +49,16 @@ def device_name() -> str:
     return d.device_kind.replace(" ", "_")
 
 
+def write_result(out_dir: str, stem: str, result: dict) -> Path:
+    """OUT/<stem>-<device>.json, and say where it went."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{stem}-{result['device']}.json"
+    path.write_text(json.dumps(result, indent=1))
+    print(f"wrote {path}")
+    return path
+
+
 def timed(fn, *args, repeats: int = 3):
     """(compile+first-call seconds, best steady-state seconds)."""
     t = time.perf_counter()
@@ -227,12 +237,7 @@ def main(argv=None) -> int:
     result["compile_s"] = compile_s
     print(f"  ES / ceiling(beta_NN) = {result['ratios']['es_over_ceiling_with_beta_nn']:.2f}; "
           f"estimated run ({n_ppo} PPO updates + {n_es} generations): {result['estimated_run_s']:.1f} s")
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"throughput-{result['device']}.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    write_result(args.out, "throughput", result)
     return 0
 
 
