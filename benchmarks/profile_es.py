@@ -5,7 +5,8 @@ and a device trace of it summarised by kernel.
 
 Variants (same episodes, same shapes as one generation of the config: pop_size x rollouts episodes):
   es               the generation as evoctl runs it (EvoControl._evaluate_chunk, one chunk = the population)
-  pre_unravelled   each member's flat vector turned into layer matrices once, before the episode scan
+  pre_unravelled   each member's flat vector turned into layer matrices once per generation, before the episode
+                   vmap (evoctl does it once per episode since this profile; before, at every low-level step)
   shared_weights   every member given the centre's weights (a plain, unbatched matmul per step)
   no_network       the same bi-level episodes with the PD law alone (the floor for this rollout structure)
   precision_*      `es` under jax.default_matmul_precision (how much the network's matmul precision costs)
@@ -30,19 +31,11 @@ import numpy as np
 
 from evoctl.config import load_config
 from evoctl.control.bilevel import BetaParams
-from evoctl.control.lowlevel import BetaNet
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from throughput import device_name, timed, write_result  # noqa: E402
-
-
-class TreeBetaNet(BetaNet):
-    """beta_NN that takes already-unravelled parameters (a flax pytree) where BetaNet takes the flat vector."""
-
-    def raw(self, params, obs):
-        return self.module.apply(params, obs)
 
 
 def fitness_fn(ec: EvoControl, bl, members_of):
@@ -97,12 +90,11 @@ def main(argv=None) -> int:
     idx = np.arange(e.pop_size, dtype=np.int32)
     args5 = (x["center"], x["std"], x["gen_key"], x["rho_params"], x["alpha"])
     bl, beta = ec.bilevel, ec.bilevel.beta
-    tree_bl = dataclasses.replace(bl, beta=TreeBetaNet(beta.variant, beta.obs_size, beta.joints, beta.hidden, beta.layers))
     members = lambda c, s, k: pgpe.member_params(c, s, k, idx, e.pop_size)
 
     variants = {
         "es": lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
-        "pre_unravelled": fitness_fn(ec, tree_bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
+        "pre_unravelled": fitness_fn(ec, bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
         "shared_weights": fitness_fn(ec, bl, lambda c, s, k: (c, None)),
         "no_network": fitness_fn(ec, dataclasses.replace(bl, beta=None), lambda c, s, k: (jnp.zeros((0,)), None)),
     }

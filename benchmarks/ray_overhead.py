@@ -81,7 +81,8 @@ def main(argv=None) -> int:
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
     pools = {n: ESWorkerPool(cfg, workers=n) for n in sizes}
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
-    runners.update({f"ray, {n} worker{'s' * (n > 1)}": p.evaluate for n, p in pools.items()})
+    label = lambda n: f"ray, {n} worker{'s' * (n > 1)}"
+    runners.update({label(n): p.evaluate for n, p in pools.items()})
     try:
         for p in pools.values():
             assert p.wait_ready(timeout_s=900) == p.target(), "workers did not start"
@@ -105,9 +106,9 @@ def main(argv=None) -> int:
     base = statistics.median(times["in-process"])
     rows = {name: {"median_s": statistics.median(t), "min_s": min(t), "times_s": t,
                    "vs_in_process": statistics.median(t) / base} for name, t in times.items()}
-    one = statistics.median(times[next(k for k in runners if k.startswith("ray, 1 "))]) if 1 in pools else None
+    one = rows[label(1)]["median_s"] if 1 in pools else None
     for n in sizes:
-        row = rows[f"ray, {n} worker{'s' * (n > 1)}"]
+        row = rows[label(n)]
         row["workers"] = n
         if one is not None:
             row["scaling_efficiency"] = one / (n * row["median_s"])

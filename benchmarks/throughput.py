@@ -79,10 +79,12 @@ def ceiling(ec: EvoControl, batches: list[int], steps: int = 1000) -> list[dict]
     rows = []
     for with_nn in (False, True):
         def run(states, flat):
+            params = beta.unravel(flat)  # once, outside the step loop, as the bi-level rollout does
+
             def body(s, _):
                 if with_nn:
                     obs = jnp.concatenate([s.obs, jnp.zeros(beta.input_size - s.obs.shape[-1])])
-                    u = beta.command(beta.unravel(flat), obs, jnp.zeros(1), jnp.zeros(1))
+                    u = beta.command(params, obs, jnp.zeros(1), jnp.zeros(1))
                 else:
                     u = jnp.zeros(1)
                 return env.step(s, u), None

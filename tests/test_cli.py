@@ -65,7 +65,9 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
 
     class FreshConfig:  # a process where nothing configured a cache
         jax_compilation_cache_dir = None
-        updates = []
+
+        def __init__(self):
+            self.updates = []
 
         def update(self, key, value):
             self.updates.append((key, value))

@@ -17,6 +17,7 @@ Two views of the same `high_level_step`:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Callable
 
@@ -73,7 +74,7 @@ class BiLevel:
 
     def unravel(self, beta: BetaParams) -> BetaParams:
         """beta with its network's parameters as layer matrices (done once, outside the low-level loop)."""
-        if self.beta is None or not isinstance(beta.flat, jax.Array):
+        if self.beta is None or isinstance(beta.flat, Mapping):  # no network, or already unravelled
             return beta
         return beta.replace(flat=self.beta.unravel(beta.flat))
 
