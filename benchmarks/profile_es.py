@@ -1,16 +1,22 @@
 """Where an ES generation's time goes: the generation's rollout timed in variants that each remove one cost,
 and a device trace of it summarised by kernel.
 
-    python benchmarks/profile_es.py [--set es.pop_size=64 ...] [--trace] [--out benchmarks/results]
+    python benchmarks/profile_es.py [--set es.pop_size=64 ...] [--variants es,no_network] [--precision]
+                                    [--trace] [--tag NAME] [--out benchmarks/results]
 
 Variants (same episodes, same shapes as one generation of the config: pop_size x rollouts episodes):
   es               the generation as evoctl runs it (EvoControl._evaluate_chunk, one chunk = the population)
+  held_state       the physics state held (copied) every step past the episode's end, as evoctl did before
+  solver_loop      the asset's solver at MuJoCo's default of 100 iterations (a while loop), as evoctl had before
+  unroll_2/4       the low-level loop unrolled 2 / 4 steps per compiled iteration
   pre_unravelled   each member's flat vector turned into layer matrices once per generation, before the episode
-                   vmap (evoctl does it once per episode since this profile; before, at every low-level step)
+                   vmap (evoctl does it once per episode)
   shared_weights   every member given the centre's weights (a plain, unbatched matmul per step)
   no_network       the same bi-level episodes with the PD law alone (the floor for this rollout structure)
-  precision_*      `es` under jax.default_matmul_precision (how much the network's matmul precision costs)
-Writes OUT/profile_es-<device>.json.
+  physics_only     env.step with zero torque, vmapped over the generation's episodes (the ceiling at this batch)
+  precision_*      (--precision) `es` under jax.default_matmul_precision
+Writes OUT/profile_es-<device>[-TAG].json after every variant (a machine taken back mid-run keeps what was done).
+XLA flags (e.g. XLA_FLAGS=--xla_gpu_enable_command_buffer=...) are recorded in the JSON; use --tag to keep runs apart.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import argparse
 import dataclasses
 import gzip
 import json
+import os
 import sys
 import tempfile
 import time
@@ -30,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoctl.config import load_config
-from evoctl.control.bilevel import BetaParams
+from evoctl.control.bilevel import BetaParams, BiLevel
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 
@@ -57,6 +64,45 @@ def fitness_fn(ec: EvoControl, bl, members_of):
     return jax.jit(run)
 
 
+class HeldStateBiLevel(BiLevel):
+    """evoctl's rollout as it was before whole-episode returns stopped holding the state past the end."""
+
+    def high_level_step(self, carry, action, beta, record=False, hold=True):
+        return super().high_level_step(carry, action, beta, record, hold=True)
+
+
+def with_solver_iterations(bl: BiLevel, iterations: int) -> BiLevel:
+    """bl with its environment rebuilt from the asset at another solver iteration cap."""
+    from evoctl.envs import base
+
+    load = base.load_model
+
+    def patched(asset, brax_custom=True):
+        model = load(asset, brax_custom)
+        model.opt.iterations = iterations
+        return model
+
+    base.load_model = patched
+    try:
+        env = type(bl.env)(episode_steps=bl.env.episode_steps, timestep=float(bl.env.mj_model.opt.timestep))
+    finally:
+        base.load_model = load
+    return dataclasses.replace(bl, env=env)
+
+
+def physics_only(ec: EvoControl, episodes: int):
+    """jit(keys) -> final qpos: env.step with zero torque for an episode's steps, vmapped over `episodes`."""
+    env, steps = ec.bilevel.env, ec.bilevel.episode_steps
+
+    def one(key):
+        state = env.reset(key)
+        return jax.lax.scan(lambda s, _: (env.step(s, jnp.zeros(env.action_size)), None), state, None, length=steps)[0]
+
+    keys = jax.random.split(jax.random.PRNGKey(5), episodes)
+    fn = jax.jit(lambda k: jax.vmap(one)(k).pipeline_state.qpos)
+    return fn, keys
+
+
 def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
     """Device kernels by total time from the perfetto JSON jax.profiler writes."""
     files = sorted(trace_dir.rglob("*.trace.json.gz"))
@@ -71,16 +117,32 @@ def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
             count[e["name"]] += 1
     busy = sum(total.values())
     rows = sorted(total, key=total.get, reverse=True)[:top]
-    return {"device_busy_us": busy, "kernels": len(total), "launches": sum(count.values()),
+    spans = [(e["ts"], e["ts"] + e["dur"]) for e in events
+             if e.get("ph") == "X" and "GPU" in pids.get(e.get("pid"), "") and "dur" in e]
+    wall = (max(b for _, b in spans) - min(a for a, _ in spans)) if spans else 0.0
+    memcpy = {n: count[n] for n in count if "memcpy" in n.lower()}
+    return {"device_busy_us": busy, "device_span_us": wall, "kernels": len(total), "launches": sum(count.values()),
+            "memcpy_launches": memcpy,
             "top": [{"name": n[:120], "us": total[n], "launches": count[n], "share": total[n] / busy} for n in rows]}
+
+
+ALL_VARIANTS = ("es", "held_state", "solver_loop", "unroll_2", "unroll_4", "pre_unravelled", "shared_weights", "no_network",
+                "physics_only")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--variants", default=",".join(ALL_VARIANTS), help="comma-separated, from: " + " ".join(ALL_VARIANTS))
+    ap.add_argument("--precision", action="store_true", help="also time `es` at three matmul precisions")
     ap.add_argument("--trace", action="store_true", help="also record and summarise a device trace of `es`")
+    ap.add_argument("--tag", default="", help="suffix of the output file's name")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
+    wanted = [v for v in args.variants.split(",") if v]
+    unknown = sorted(set(wanted) - set(ALL_VARIANTS))
+    if unknown:
+        ap.error(f"--variants: unknown {', '.join(unknown)}")
     cfg = load_config("configs/reacher1d.yaml", args.overrides)
     ec = EvoControl.from_config(cfg)
     e = cfg.es
@@ -91,25 +153,43 @@ def main(argv=None) -> int:
     args5 = (x["center"], x["std"], x["gen_key"], x["rho_params"], x["alpha"])
     bl, beta = ec.bilevel, ec.bilevel.beta
     members = lambda c, s, k: pgpe.member_params(c, s, k, idx, e.pop_size)
+    own = lambda c, s, k: (members(c, s, k), 0)
+    fields = {f.name: getattr(bl, f.name) for f in dataclasses.fields(bl)}
 
-    variants = {
-        "es": lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
-        "pre_unravelled": fitness_fn(ec, bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
-        "shared_weights": fitness_fn(ec, bl, lambda c, s, k: (c, None)),
-        "no_network": fitness_fn(ec, dataclasses.replace(bl, beta=None), lambda c, s, k: (jnp.zeros((0,)), None)),
+    builders = {
+        "es": lambda: lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
+        "held_state": lambda: fitness_fn(ec, HeldStateBiLevel(**fields), own),
+        "solver_loop": lambda: fitness_fn(ec, with_solver_iterations(bl, 100), own),
+        "unroll_2": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=2), own),
+        "unroll_4": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=4), own),
+        "pre_unravelled": lambda: fitness_fn(ec, bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
+        "shared_weights": lambda: fitness_fn(ec, bl, lambda c, s, k: (c, None)),
+        "no_network": lambda: fitness_fn(ec, dataclasses.replace(bl, beta=None), lambda c, s, k: (jnp.zeros((0,)), None)),
     }
     steps = e.pop_size * e.rollouts * bl.episode_steps
-    result = {"device": device_name(), "jax": jax.__version__, "pop_size": e.pop_size, "rollouts": e.rollouts,
-              "episode_steps": bl.episode_steps, "variants": {}}
+    result = {"device": device_name(), "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "pop_size": e.pop_size, "rollouts": e.rollouts, "episode_steps": bl.episode_steps,
+              "solver": {"iterations": int(bl.env.mj_model.opt.iterations),
+                         "ls_iterations": int(bl.env.mj_model.opt.ls_iterations)}, "variants": {}}
+    stem = "profile_es" + (f"-{args.tag}" if args.tag else "")
     print(f"device {result['device']}: one generation = {e.pop_size} x {e.rollouts} episodes x {bl.episode_steps} steps")
-    reference = np.asarray(variants["es"](*args5))
-    for name, fn in variants.items():
-        first, best = timed(fn, *args5)
-        same = bool(np.allclose(np.asarray(fn(*args5)), reference, rtol=1e-4, atol=1e-4)) if name != "shared_weights" else None
+    es = builders["es"]()
+    reference = np.asarray(es(*args5))
+    for name in wanted:
+        if name == "physics_only":
+            fn, keys = physics_only(ec, e.pop_size * e.rollouts)
+            first, best = timed(fn, keys)
+            same = None
+        else:
+            fn = es if name == "es" else builders[name]()
+            first, best = timed(fn, *args5)
+            same = None if name == "shared_weights" else bool(np.array_equal(np.asarray(fn(*args5)), reference))
         result["variants"][name] = {"seconds": best, "steps_per_s": steps / best, "compile_s": first - best,
-                                    "matches_es": same}
-        print(f"  {name:<16} {best:8.3f} s  {steps / best:14,.0f} steps/s  (compile {first - best:.1f} s)")
-    for precision in ("bfloat16", "tensorfloat32", "float32"):
+                                    "bitwise_es": same}
+        print(f"  {name:<16} {best:8.3f} s  {steps / best:14,.0f} steps/s  (compile {first - best:.1f} s)"
+              + ("" if same is None else f"  bitwise = es: {same}"))
+        write_result(args.out, stem, result)
+    for precision in ("bfloat16", "tensorfloat32", "float32") if args.precision else ():
         with jax.default_matmul_precision(precision):
             fn = jax.jit(lambda *a: ec._evaluate_chunk.__wrapped__(a[0], a[1], a[2], idx, a[3], a[4]))
             first, best = timed(fn, *args5)
@@ -120,14 +200,16 @@ def main(argv=None) -> int:
     if args.trace:
         with tempfile.TemporaryDirectory() as d:
             with jax.profiler.trace(d, create_perfetto_trace=True):
-                jax.block_until_ready(variants["es"](*args5))
+                jax.block_until_ready(es(*args5))
             result["trace"] = summarise_trace(Path(d))
         t = result["trace"]
         if "top" in t:
-            print(f"  trace: {t['launches']} launches of {t['kernels']} kernels, {t['device_busy_us'] / 1e6:.3f} s busy")
-            for row in t["top"][:12]:
+            per_step = t["launches"] / (bl.horizon * bl.G)
+            print(f"  trace: {t['launches']} launches ({per_step:.0f} per low-level step) of {t['kernels']} kernels, "
+                  f"{t['device_busy_us'] / 1e6:.3f} s busy of {t['device_span_us'] / 1e6:.3f} s; memcpy {t['memcpy_launches']}")
+            for row in t["top"][:15]:
                 print(f"    {row['share']:6.1%} {row['launches']:7d}x  {row['name']}")
-    write_result(args.out, "profile_es", result)
+    write_result(args.out, stem, result)
     return 0
 
 

@@ -380,18 +380,18 @@ def velocity_steps(fixed_env):
     cfg = from_dict({"method": "pd_velocity", "env_options": {"fixed_goal": True}})
     bl = build_bilevel(cfg, env=fixed_env)
 
-    def run(action, t0):
+    def run(action, t0, hold=True):
         carry = bl.init(jax.random.PRNGKey(0))
         carry = carry.replace(t=jnp.asarray(t0, jnp.int32))
 
         def body(c, _):
-            c, r, tr = bl.high_level_step(c, action, bl.no_beta(), record=True)
+            c, r, tr = bl.high_level_step(c, action, bl.no_beta(), record=True, hold=hold)
             return c, (r, tr)
 
         carry, (rewards, trace) = jax.lax.scan(body, carry, None, length=4)
         return carry.t, rewards, trace
 
-    return bl, jax.jit(run)
+    return bl, jax.jit(run, static_argnames="hold")
 
 
 def test_pd_velocity_tracks_commanded_velocity(velocity_steps):
@@ -438,3 +438,15 @@ def test_last_high_level_step_runs_only_the_remaining_steps(velocity_steps):
     qd = tr["qd"].reshape(-1)
     assert np.all(q[8:] == q[8]) and np.all(qd[8:] == qd[8])
     assert q[8] != q[0], "the 8 active steps moved the arm"
+
+
+def test_rewards_past_the_end_are_zero_without_holding_the_state(velocity_steps):
+    """Whole-episode returns run without `hold` (no copy of the physics state every step): the arm then keeps
+    moving past the end, but those steps still earn nothing, so the rewards are the held run's, bit for bit."""
+    bl, run = velocity_steps
+    action = jnp.asarray([0.5], jnp.float32)
+    _, held_rewards, held = jax.device_get(run(action, 1000 - 8, hold=True))
+    _, free_rewards, free = jax.device_get(run(action, 1000 - 8, hold=False))
+    q_held, q_free = held["q"].reshape(-1), free["q"].reshape(-1)
+    assert np.array_equal(q_free[:9], q_held[:9]) and q_free[-1] != q_held[-1], "unheld, the arm moves on"
+    assert np.array_equal(free_rewards, held_rewards) and np.all(free["reward"].reshape(-1)[8:] == 0)

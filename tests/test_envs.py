@@ -53,23 +53,24 @@ def test_mjx_agrees_with_native_mujoco(reacher):
     assert err < 1e-4, f"max |q_mjx - q_native| = {err:.2e}"
 
 
-def test_reacher_line_search_cap_changes_no_bit(reacher, monkeypatch):
-    """reacher1d.xml caps MJX's line search at 4 iterations (it is a fixed-length scan under vmap). Bang-bang torques
-    that slam the arm into both joint limits give bitwise the same trajectories as MuJoCo's default of 50."""
+def test_reacher_solver_caps_change_no_bit(reacher, monkeypatch):
+    """reacher1d.xml caps MJX's solver at 1 iteration (a batched while loop makes the GPU wait for the host every
+    iteration) and its line search at 4 (a fixed-length scan under vmap). Bang-bang torques that slam the arm into
+    both joint limits give bitwise the same trajectories as MuJoCo's defaults of 100 and 50."""
     import evoctl.envs.base as base
     from evoctl.envs import Reacher1D
 
-    assert reacher.mj_model.opt.ls_iterations == 4
+    assert (reacher.mj_model.opt.iterations, reacher.mj_model.opt.ls_iterations) == (1, 4)
     load = base.load_model
 
-    def default_ls(asset, brax_custom=True):
+    def defaults(asset, brax_custom=True):
         model = load(asset, brax_custom)
-        model.opt.ls_iterations = 50
+        model.opt.iterations, model.opt.ls_iterations = 100, 50
         return model
 
-    monkeypatch.setattr(base, "load_model", default_ls)
+    monkeypatch.setattr(base, "load_model", defaults)
     uncapped = Reacher1D()
-    assert uncapped.mj_model.opt.ls_iterations == 50
+    assert (uncapped.mj_model.opt.iterations, uncapped.mj_model.opt.ls_iterations) == (100, 50)
 
     def rollouts(env, keys):
         def one(key):
@@ -78,17 +79,17 @@ def test_reacher_line_search_cap_changes_no_bit(reacher, monkeypatch):
 
             def step(s, i):
                 s = env.step(s, torques[i // 16][None])
-                return s, s.pipeline_state.qpos
+                return s, (s.pipeline_state.qpos, s.pipeline_state.qvel)
 
             return jax.lax.scan(step, env.reset(k_reset), jnp.arange(400))[1]
 
-        return np.asarray(jax.jit(jax.vmap(one))(keys))
+        return jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(keys))
 
     keys = jax.random.split(jax.random.PRNGKey(0), 32)
-    q_cap, q_default = rollouts(reacher, keys), rollouts(uncapped, keys)
+    (q_cap, qd_cap), (q_default, qd_default) = rollouts(reacher, keys), rollouts(uncapped, keys)
     at_limit = (q_default[..., 0] > 3.1) | (q_default[..., 0] < -3.1)
     assert at_limit.sum() > 100, "the torques should drive the arm into its joint limits"
-    assert np.array_equal(q_cap, q_default)
+    assert np.array_equal(q_cap, q_default) and np.array_equal(qd_cap, qd_default)
 
 
 def test_reacher_reset_ranges(reacher):

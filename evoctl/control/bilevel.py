@@ -5,8 +5,8 @@ when the controller has no network.
 
 Episode length. An episode is `episode_steps` low-level steps (1000 at 500 Hz = 2 s). With G = 16 that is 62.5
 high-level steps: the episode has ceil(1000 / 16) = 63 high-level steps and the last one runs only the 8
-low-level steps that remain. Steps past the end are masked (the physics state is held, the reward is 0), so an
-episode's return is the sum of exactly `episode_steps` low-level rewards, and every rollout has one fixed shape.
+low-level steps that remain. Steps past the end earn no reward (and in PPO's view the physics state is held), so
+an episode's return is the sum of exactly `episode_steps` low-level rewards, and every rollout has one fixed shape.
 
 Two views of the same `high_level_step`:
 - `episode_return` / `episode_trace`: one whole episode as one `lax.scan` (evaluation and ES fitness); it vmaps
@@ -55,6 +55,7 @@ class BiLevel:
     episode_steps: int
     max_velocity: float
     beta: lowlevel.BetaNet | None = None
+    unroll: int = 1  # low-level steps per iteration of the compiled loop (lax.scan's unroll)
 
     @property
     def horizon(self) -> int:
@@ -78,8 +79,14 @@ class BiLevel:
             return beta
         return beta.replace(flat=self.beta.unravel(beta.flat))
 
-    def high_level_step(self, carry: Carry, action: jax.Array, beta: BetaParams, record: bool = False):
-        """Run G low-level steps under one high-level action. Returns (carry, summed reward, per-step trace)."""
+    def high_level_step(
+        self, carry: Carry, action: jax.Array, beta: BetaParams, record: bool = False, hold: bool = True
+    ):
+        """Run G low-level steps under one high-level action. Returns (carry, summed reward, per-step trace).
+
+        Steps past the episode's end earn nothing; with `hold` they also leave the state as it was at the end (PPO
+        bootstraps from that state's observation). A whole-episode return needs only the reward masked: without
+        `hold` the rollout skips copying the whole physics state every step."""
         env, joints = self.env, self.env.joints
         beta = self.unravel(beta)
         memory = pd.new_high_level_action(carry.memory, env.joint_pos(carry.env_state))
@@ -97,14 +104,16 @@ class BiLevel:
             new_state = env.step(state, u)
             new_mem = pd.advance(self.law, mem, target, self.dt, joints)
             active = c.t < self.episode_steps
-            keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)
+            if hold:
+                keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)
+                new_state, new_mem = keep(new_state, state), keep(new_mem, mem)
             reward = jnp.where(active, new_state.reward, 0.0)
-            nxt = Carry(keep(new_state, state), keep(new_mem, mem), c.t + active.astype(jnp.int32))
+            nxt = Carry(new_state, new_mem, c.t + active.astype(jnp.int32))
             trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active} if record else None
             return nxt, (reward, trace)
 
         carry = carry.replace(memory=memory)
-        carry, (rewards, trace) = jax.lax.scan(low_level, carry, jnp.arange(self.G))
+        carry, (rewards, trace) = jax.lax.scan(low_level, carry, jnp.arange(self.G), unroll=self.unroll)
         return carry, jnp.sum(rewards), trace
 
     # --- whole episodes ---------------------------------------------------------------------------------------
@@ -116,7 +125,7 @@ class BiLevel:
         def step(c, k):
             obs = c.env_state.obs
             action = policy(policy_params, obs, k)
-            c, r, trace = self.high_level_step(c, action, beta, record)
+            c, r, trace = self.high_level_step(c, action, beta, record, hold=False)
             out = (r, trace, action, obs) if record else (r, None, None, None)
             return c, out
 

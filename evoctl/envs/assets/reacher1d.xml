@@ -3,14 +3,18 @@
      root fromto given its sixth coordinate.
      Added: ls_iterations="4". MJX runs its line search as a fixed-length scan (no early exit under vmap), so the
      default 50 iterations cost about half of every step on a GPU; this model's line search converges in at most
-     2, and trajectories with 4 are bitwise those with 50 (tests/test_envs.py checks it). -->
+     2, and trajectories with 4 are bitwise those with 50 (tests/test_envs.py checks it).
+     Added: iterations="1". With more than one, MJX runs the solver as a while loop whose batched condition makes the
+     GPU wait for the host after every iteration; the model's dofs are decoupled (diagonal mass matrix, one limit per
+     dof), so the first Newton step with its exact line search is already the minimum, and trajectories with 1 are
+     bitwise those with MuJoCo's default of 100 (tested too). -->
 <mujoco model="reacher_1d">
   <compiler angle="radian" inertiafromgeom="true"/>
   <default>
     <joint armature="1" damping="1.0" limited="true"/>
     <geom conaffinity="0" contype="0" friction="1 0.1 0.1" rgba="0.4 0.33 0.26 1.0"/>
   </default>
-  <option gravity="0 0 0" timestep="0.002" ls_iterations="4"/>
+  <option gravity="0 0 0" timestep="0.002" iterations="1" ls_iterations="4"/>
   <custom>
     <!-- brax custom params -->
     <numeric data="0 0.1 -0.1" name="init_qpos"/>

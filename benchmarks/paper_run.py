@@ -1,0 +1,103 @@
+"""The whole run, end to end, as a user starts it: `evoctl train CONFIG --in-process`, timed from process start to
+exit, with a cold and then a warm JAX compilation cache, and the wall time split by where it went.
+
+    python benchmarks/paper_run.py [--config configs/reacher1d.yaml] [--set es.pop_size=64 ...]
+                                   [--runs cold warm] [--out benchmarks/results]
+
+Per run (from the run's metrics.parquet, whose rows carry unix timestamps, and the `wall_time` metric, which
+counts from the training loop's start):
+  before_loop_s     process start to the training loop: interpreter, imports, backend, model build, run directory
+  first_ppo_s       the first PPO update, which includes the initial state and compiling the update
+  first_es_s        the first ES generation, which includes compiling the evaluation and PGPE's tell
+  ppo_median_s, es_median_s and their counts: the steady state
+  after_loop_s      the last unit's row to process exit: final checkpoint, metrics, interpreter teardown
+Writes OUT/paper_run-<device>.json after each run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from throughput import device_name, write_result  # noqa: E402
+
+from evoctl.io.metrics import read_metrics_table  # noqa: E402
+
+
+def unit_times(run_dir: Path) -> dict:
+    """Per-unit wall times from the metrics: a unit's time is the gap between its row and the previous row."""
+    rows = read_metrics_table(run_dir).to_pylist()
+    by_unit: dict[tuple, dict] = {}
+    for r in rows:
+        by_unit.setdefault((r["kind"], r["step"]), {"kind": r["kind"], "unix": r["wall_time"]})[r["name"]] = r["value"]
+    units = sorted(by_unit.values(), key=lambda u: u["unix"])
+    loop_start = units[0]["unix"] - units[0]["wall_time"]
+    prev, out = loop_start, []
+    for u in units:
+        out.append((u["kind"], u["unix"] - prev))
+        prev = u["unix"]
+    return {"loop_start_unix": loop_start, "last_unix": units[-1]["unix"], "units": out}
+
+
+def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path) -> dict:
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir)
+    cmd = [sys.executable, "-m", "evoctl", "train", config, "--in-process", "--run-dir", str(run_dir)]
+    for o in overrides:
+        cmd += ["--set", o]
+    launched = time.time()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    exited = time.time()
+    if proc.returncode != 0:
+        raise SystemExit(f"evoctl train failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    t = unit_times(run_dir)
+    kinds = lambda k: [s for kind, s in t["units"] if kind == k]
+    ppo, es, sections = kinds("ppo"), kinds("es"), kinds("section")
+    return {
+        "total_s": exited - launched,
+        "before_loop_s": t["loop_start_unix"] - launched,
+        "loop_s": t["last_unix"] - t["loop_start_unix"],
+        "after_loop_s": exited - t["last_unix"],
+        "first_ppo_s": ppo[0] if ppo else None,
+        "first_es_s": es[0] if es else None,
+        "ppo_count": len(ppo), "ppo_median_s": statistics.median(ppo[1:]) if len(ppo) > 1 else None,
+        "es_count": len(es), "es_median_s": statistics.median(es[1:]) if len(es) > 1 else None,
+        "ppo_total_s": sum(ppo), "es_total_s": sum(es), "section_total_s": sum(sections),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/reacher1d.yaml")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--runs", nargs="+", default=["cold", "warm"], choices=["cold", "warm"],
+                    help="cold: a fresh compilation cache; warm: the cache the previous run filled")
+    ap.add_argument("--out", default="benchmarks/results")
+    args = ap.parse_args(argv)
+    import jax
+
+    result = {"device": device_name(), "jax": jax.__version__, "config": args.config, "overrides": args.overrides,
+              "runs": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = str(Path(tmp) / "jax-cache")
+        for i, kind in enumerate(args.runs):
+            if kind == "cold" and i > 0:
+                cache = str(Path(tmp) / f"jax-cache-{i}")
+            r = {"cache": kind, **one_run(args.config, args.overrides, cache, Path(tmp) / f"run-{i}")}
+            result["runs"].append(r)
+            print(f"{kind} cache: {r['total_s']:.1f} s = {r['before_loop_s']:.1f} before the loop + {r['loop_s']:.1f} "
+                  f"loop + {r['after_loop_s']:.1f} after; first PPO {r['first_ppo_s']:.1f} s, first ES "
+                  f"{r['first_es_s'] or 0:.1f} s; steady PPO {r['ppo_median_s'] or 0:.3f} s x {r['ppo_count']}, "
+                  f"ES {r['es_median_s'] or 0:.3f} s x {r['es_count']}", flush=True)
+            write_result(args.out, "paper_run", result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
