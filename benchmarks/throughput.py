@@ -190,14 +190,21 @@ def checkpoint_cost(ec: EvoControl, state) -> dict:
 
     with tempfile.TemporaryDirectory() as d:
         run = Run(Path(d), ec.cfg)
-        times = []
+        times, on_path = [], []
         for i in range(3):
             t = time.perf_counter()
             path = run.save(state, 0.0)
             times.append(time.perf_counter() - t)
+        for i in range(3):  # what the training loop waits for: the copy to the host; the write runs beside it
+            run.wait_for_saves()
+            t = time.perf_counter()
+            run.save_in_background(state, 0.0)
+            on_path.append(time.perf_counter() - t)
+        run.wait_for_saves()
         size = path.stat().st_size
-    print(f"  checkpoint: {min(times) * 1e3:.1f} ms, {size / 1e6:.2f} MB")
-    return {"write_s": min(times), "bytes": size}
+    print(f"  checkpoint: {min(times) * 1e3:.1f} ms to write, {min(on_path) * 1e3:.1f} ms on the loop's path, "
+          f"{size / 1e6:.2f} MB")
+    return {"write_s": min(times), "on_path_s": min(on_path), "bytes": size}
 
 
 def main(argv=None) -> int:
@@ -231,7 +238,7 @@ def main(argv=None) -> int:
         "es_over_ceiling_with_beta_nn": result["es"]["steps_per_s"] / best_nn,
         "es_over_raw_ceiling": result["es"]["steps_per_s"] / best_raw,
     }
-    # The whole paper-budget run, estimated from the measured units (measured end to end by paper_run.py).
+    # The whole paper-budget run, estimated from the measured units (measured end to end by benchmarks/paper_run.py).
     n_ppo = ec.sections * ec.updates_per_section
     n_es = sum(ec._evolves(k) for k in range(ec.sections)) * ec.generations
     result["estimated_run_s"] = n_ppo * result["ppo"]["update_s"] + n_es * result["es"]["in_process_s"]

@@ -12,6 +12,7 @@ population) or by the Ray worker pool (evoctl.service). Everything else is the s
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -52,6 +53,8 @@ class Run:
         self.ec = EvoControl.from_config(cfg)
         self.checkpoints = CheckpointManager(self.dir, keep=cfg.checkpoint.keep)
         self.wall_before = 0.0  # wall time of earlier sessions of this run (resume)
+        self._writer: ThreadPoolExecutor | None = None  # writes the training loop's checkpoints, one at a time
+        self._pending: Future | None = None
 
     # --- starting and resuming ----------------------------------------------------------------------------------
     @staticmethod
@@ -97,11 +100,34 @@ class Run:
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
     def save(self, state: EvoState, wall_time: float) -> Path:
+        """Write a checkpoint of `state` now; returns its path."""
+        self.wait_for_saves()
+        return self._write(*self._snapshot(state, wall_time))
+
+    def save_in_background(self, state: EvoState, wall_time: float) -> None:
+        """Checkpoint `state`: copied to the host now, serialised and written while training goes on. Writes stay in
+        order, at most one in flight; a failed write raises at the next save or at `wait_for_saves`. A run killed
+        mid-write loses only that checkpoint (files appear atomically) and resumes, exactly, from the one before."""
+        snapshot = self._snapshot(state, wall_time)
+        self.wait_for_saves()
+        if self._writer is None:
+            self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="evoctl-checkpoint")
+        self._pending = self._writer.submit(self._write, *snapshot)
+
+    def wait_for_saves(self) -> Path | None:
+        """Block until the background checkpoint (if any) is on disk; returns its path."""
+        pending, self._pending = self._pending, None
+        return pending.result() if pending is not None else None
+
+    def _snapshot(self, state: EvoState, wall_time: float) -> tuple:
         progress = self.ec.progress(state)
         progress["wall_time"] = wall_time
         meta = {"format": FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
         score = float(state.section_best_fitness) if int(state.phase) == ES_PHASE else None
-        return self.checkpoints.save(progress["units_done"], {"state": state}, meta, score=score)
+        return progress["units_done"], jax.device_get(state), meta, score
+
+    def _write(self, units_done: int, host_state, meta: dict, score: float | None) -> Path:
+        return self.checkpoints.save(units_done, {"state": host_state}, meta, score=score)
 
     def _should_checkpoint(self, state: EvoState, kind: str) -> bool:
         if int(state.phase) == DONE or kind in ("section", "phase"):
@@ -128,7 +154,7 @@ class Run:
         wall = lambda: self.wall_before + time.monotonic() - start
         if state is None:
             state = ec.init()
-            self.save(state, 0.0)
+            self.save_in_background(state, 0.0)
         done = ec.progress(state)["units_done"]
         metrics = MetricsLogger(self.dir, truncate_after={"ppo": done, "es": done, "section": done})
         try:
@@ -144,10 +170,13 @@ class Run:
                         values.update(extra_metrics())
                     metrics.log(kind, info["units_done"], values)
                 if self._should_checkpoint(state, kind):
-                    self.save(state, wall())
+                    self.save_in_background(state, wall())
                     metrics.flush()
                 if progress is not None:
                     progress({**info, "kind": kind, "metrics": _scalars(unit_metrics), "wall_time": wall()})
         finally:
-            metrics.close()
+            try:
+                self.wait_for_saves()
+            finally:
+                metrics.close()
         return state

@@ -183,6 +183,29 @@ def test_kill_during_a_checkpoint_write(tmp_path, uninterrupted, monkeypatch):
     assert_same_bits(reference, final)
 
 
+def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted, monkeypatch):
+    """The loop hands a checkpoint to the writer thread and runs the next unit: the writer here waits for that
+    unit's progress report (it would time out if the loop waited for the write), and the run's bits are unchanged."""
+    import threading
+
+    reference, cfg = uninterrupted
+    run = Run.create(tmp_path / "run", cfg)
+    next_unit_ran, overlapped = threading.Event(), []
+    real_write = run._write
+
+    def slow_write(*args):
+        overlapped.append(next_unit_ran.wait(timeout=60))
+        next_unit_ran.clear()
+        return real_write(*args)
+
+    monkeypatch.setattr(run, "_write", slow_write)
+    final = run.train(progress=lambda info: next_unit_ran.set())
+    assert len(overlapped) > 3 and all(overlapped), "each write overlapped the unit after it"
+    assert_same_bits(reference, final)
+    _, state, _ = Run.open(tmp_path / "run")
+    assert_same_bits(reference, state)
+
+
 def test_corrupt_newest_checkpoint_falls_back(tmp_path, uninterrupted, capsys):
     reference, cfg = uninterrupted
     run = Run.create(tmp_path / "run", cfg)
