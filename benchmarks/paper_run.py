@@ -2,7 +2,7 @@
 exit, with a cold and then a warm JAX compilation cache, and the wall time split by where it went.
 
     python benchmarks/paper_run.py [--config configs/reacher1d.yaml] [--set es.pop_size=64 ...]
-                                   [--runs cold warm] [--out benchmarks/results]
+                                   [--runs cold warm] [--out benchmarks/results] [--keep-runs DIR]
 
 Per run (from the run's metrics.parquet, whose rows carry unix timestamps, and the `wall_time` metric, which
 counts from the training loop's start):
@@ -79,6 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", nargs="+", default=["cold", "warm"], choices=["cold", "warm"],
                     help="cold: a fresh compilation cache; warm: the cache the previous run filled")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--keep-runs", default=None, help="put the run directories here (default: a temporary one)")
     args = ap.parse_args(argv)
     import jax
 
@@ -86,10 +87,11 @@ def main(argv=None) -> int:
               "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         cache = str(Path(tmp) / "jax-cache")
+        runs = Path(args.keep_runs or tmp)
         for i, kind in enumerate(args.runs):
             if kind == "cold" and i > 0:
                 cache = str(Path(tmp) / f"jax-cache-{i}")
-            r = {"cache": kind, **one_run(args.config, args.overrides, cache, Path(tmp) / f"run-{i}")}
+            r = {"cache": kind, **one_run(args.config, args.overrides, cache, runs / f"run-{i}-{kind}")}
             result["runs"].append(r)
             print(f"{kind} cache: {r['total_s']:.1f} s = {r['before_loop_s']:.1f} before the loop + {r['loop_s']:.1f} "
                   f"loop + {r['after_loop_s']:.1f} after; first PPO {r['first_ppo_s']:.1f} s, first ES "
