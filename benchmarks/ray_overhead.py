@@ -83,20 +83,23 @@ def main(argv=None) -> int:
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
     label = lambda n: f"ray, {n} worker{'s' * (n > 1)}"
     runners.update({label(n): p.evaluate for n, p in pools.items()})
+    started = time.perf_counter()
     try:
         for p in pools.values():
             assert p.wait_ready(timeout_s=900) == p.target(), "workers did not start"
+        print(f"{sum(sizes)} workers ready after {time.perf_counter() - started:.1f} s", flush=True)
         reference = None
         for fn in runners.values():  # warm-up: compile in-process, first transfers
             _, out = timed(fn, inputs)
             reference = out if reference is None else reference
         times = {name: [] for name in runners}
         same = True
-        for _ in range(args.repeats):  # interleaved, so a busy machine slows all three alike
+        for r in range(args.repeats):  # interleaved, so a busy machine slows all of them alike
             for name, fn in runners.items():
                 dt, out = timed(fn, inputs)
                 times[name].append(dt)
                 same &= bool(np.array_equal(out, reference))
+            print(f"round {r + 1}/{args.repeats}: " + ", ".join(f"{n} {t[-1]:.3f} s" for n, t in times.items()), flush=True)
         moved = pools[sizes[-1]].metrics()
     finally:
         for p in pools.values():
