@@ -152,6 +152,8 @@ class Run:
         ec = self.ec
         start = time.monotonic()
         wall = lambda: self.wall_before + time.monotonic() - start
+        # In-process units compile in the background: the ES ones while the PPO phase runs.
+        ec.compile_in_background(ppo=ppo_update is None, es=evaluate is None)
         if state is None:
             state = ec.init()
             self.save_in_background(state, 0.0)

@@ -37,6 +37,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo
+from evoctl.learn.aot import BackgroundCompiled, in_background
 
 PPO_PHASE, ES_PHASE, DONE = 0, 1, 2
 PHASE_NAMES = {PPO_PHASE: "ppo", ES_PHASE: "es", DONE: "done"}
@@ -120,8 +121,28 @@ class EvoControl:
         return self._init_jit()
 
     @cached_property
-    def _init_jit(self) -> Callable:
-        return jax.jit(self._init)
+    def _init_jit(self) -> BackgroundCompiled:
+        return BackgroundCompiled(jax.jit(self._init))
+
+    def compile_in_background(self, ppo: bool = True, es: bool = True) -> None:
+        """Start compiling this run's units in background threads (evoctl.learn.aot), for the shapes the run uses:
+        the initial state, and (`ppo`) the PPO update, (`es`) the ES evaluation of a chunk and PGPE's tell. The
+        training loop then finds each unit compiled, or waits for it; the ES units compile during the PPO phase."""
+        units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
+        del units  # built here, in this thread: cached_property is not thread-safe
+        self._init_jit.compile_in_background(lambda: ())
+        state = in_background(lambda: jax.eval_shape(self._init))
+        if ppo and self.updates_per_section > 0:
+            self._ppo_update.compile_in_background(lambda: (state.result(),))
+        if es and self.is_evocontrol and self.generations > 0:
+            def chunk_args():
+                x = jax.eval_shape(self._es_arrays, state.result())
+                indices = jax.ShapeDtypeStruct((self.chunk_size,), jnp.int32)
+                return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
+
+            fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
+            self._evaluate_chunk.compile_in_background(chunk_args)
+            self._tell.compile_in_background(lambda: (state.result(), fitness))
 
     def _init(self) -> EvoState:
         run_key = jax.random.PRNGKey(self.cfg.seed)
@@ -202,7 +223,7 @@ class EvoControl:
             new_ppo, metrics = self.ppo.update(state.ppo, self.beta(state))
             return state.replace(ppo=new_ppo, step=state.step + 1), metrics
 
-        return jax.jit(update)
+        return BackgroundCompiled(jax.jit(update))
 
     @cached_property
     def _tell(self) -> Callable:
@@ -223,7 +244,7 @@ class EvoControl:
             )
             return state, metrics
 
-        return jax.jit(tell)
+        return BackgroundCompiled(jax.jit(tell))
 
     def gen_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 3), state.section, state.step)
@@ -248,24 +269,30 @@ class EvoControl:
             keys = self.episode_keys(gen_key)
             return jax.vmap(member_fitness, in_axes=(0, None, None, None))(members, keys, rho_params, alpha)
 
-        return jax.jit(chunk_fitness)
+        return BackgroundCompiled(jax.jit(chunk_fitness))
+
+    @property
+    def chunk_size(self) -> int:
+        return min(self.cfg.es.chunk, self.cfg.es.pop_size)
+
+    def _es_arrays(self, state: EvoState) -> dict:
+        return {
+            "center": state.pgpe.center,
+            "std": state.pgpe.std,
+            "gen_key": self.gen_key(state),
+            "rho_params": self.ppo.policy_params(state.ppo),
+            "alpha": state.alpha,
+        }
 
     def es_inputs(self, state: EvoState) -> dict:
         """Everything a worker needs to evaluate any slice of this generation (numpy: cheap to ship)."""
-        to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)
-        return {
-            "center": np.asarray(state.pgpe.center),
-            "std": np.asarray(state.pgpe.std),
-            "gen_key": np.asarray(self.gen_key(state)),
-            "rho_params": to_np(self.ppo.policy_params(state.ppo)),
-            "alpha": np.asarray(state.alpha),
-        }
+        return jax.tree_util.tree_map(np.asarray, self._es_arrays(state))
 
     def evaluate_slice(self, inputs: dict, start: int, count: int) -> np.ndarray:
         """Fitness of members [start, start + count). Members are evaluated in fixed-size chunks (the last one
         padded) so a member's arithmetic never depends on which slice it came in: results are bitwise the same
         however the population is split."""
-        chunk = min(self.cfg.es.chunk, self.cfg.es.pop_size)
+        chunk = self.chunk_size
         out = []
         for lo in range(start, start + count, chunk):
             n = min(chunk, start + count - lo)
