@@ -48,26 +48,13 @@ def pd_bl(reacher):
     return build_bilevel(from_dict({"method": "pd_position"}), env=reacher)
 
 
-class _KnownObsSize:
-    """The env with `observation_size` answered from an abstract reset. brax's property runs an eager reset on
-    every access (20-40 s the first time on CPU, ~4 s after), and build_bilevel reads it once per evocontrol build."""
-
-    def __init__(self, env):
-        self._env = env
-        self.observation_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[0]
-
-    def __getattr__(self, name):
-        return getattr(self._env, name)
-
-
 @pytest.fixture(scope="module")
 def beta_bls(reacher):
     """evocontrol BiLevels for the variants the blend tests use, built by build_bilevel (its wiring included)."""
-    proxy = _KnownObsSize(reacher)
     out = {}
     for variant in ("full_state", "learned_gains"):
         cfg = from_dict({"method": "evocontrol", "variant": variant, "es": {"hidden": HIDDEN}})
-        bl = dataclasses.replace(build_bilevel(cfg, env=proxy), env=reacher)
+        bl = build_bilevel(cfg, env=reacher)
         assert bl.beta.variant == variant and bl.beta.hidden == HIDDEN and bl.beta.obs_size == 4
         assert bl.beta.joints is reacher.joints and bl.G == 16 and bl.episode_steps == 1000
         out[variant] = bl

@@ -163,6 +163,14 @@ def test_safety_without_obstacle_reaches_goal_freely():
     assert float(np.max(np.asarray(force))) == 0.0
 
 
+@pytest.mark.parametrize("env_name", ["reacher", "safety"])
+def test_declared_observation_size_is_what_reset_and_step_give(env_name, request):
+    env = request.getfixturevalue(env_name)
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    stepped = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
+    assert state.obs.shape == stepped.obs.shape == (env.observation_size,)
+
+
 def test_envs_cli_json():
     out = subprocess.run([sys.executable, "-m", "evoctl", "envs", "--json"], capture_output=True, text=True, check=True)
     rows = {r["name"]: r for r in json.loads(out.stdout.strip().splitlines()[-1])}

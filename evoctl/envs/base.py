@@ -82,6 +82,7 @@ class ControlEnv(PipelineEnv):
 
     name: str = ""
     asset: str = ""
+    observation_dim: int = 0  # length of State.obs
 
     def __init__(self, episode_steps: int = 1000, timestep: float = 0.002):
         model = load_model(self.asset, brax_custom=False)
@@ -115,10 +116,9 @@ class ControlEnv(PipelineEnv):
 
     @property
     def observation_size(self) -> int:
-        # brax's property runs an eager reset on every read (seconds on CPU); the shape alone is enough.
-        if not hasattr(self, "_obs_size"):
-            self._obs_size = int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
-        return self._obs_size
+        # Declared, not derived: brax's property runs an eager reset, and even an abstract one traces MJX's forward
+        # pass (over a second, in every process that builds the env). tests/test_envs.py checks it against reset.
+        return self.observation_dim
 
     def describe(self) -> dict:
         return {

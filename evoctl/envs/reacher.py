@@ -31,6 +31,7 @@ class Reacher1D(ControlEnv):
 
     name = "reacher1d"
     asset = "reacher1d.xml"
+    observation_dim = 4
 
     def __init__(self, episode_steps: int = 1000, timestep: float = 0.002, fixed_goal: bool = False):
         super().__init__(episode_steps, timestep)
@@ -73,6 +74,7 @@ class SafetyReacher(ControlEnv):
 
     name = "safety_reacher"
     asset = "safety_reacher.xml"
+    observation_dim = 5
     goal = float(np.pi / 2)
 
     def __init__(self, episode_steps: int = 1000, timestep: float = 0.002, obstacle_prob: float = 0.25):
