@@ -153,7 +153,7 @@ class Run:
         start = time.monotonic()
         wall = lambda: self.wall_before + time.monotonic() - start
         # In-process units compile in the background: the ES ones while the PPO phase runs.
-        ec.compile_in_background(ppo=ppo_update is None, es=evaluate is None)
+        ec.compile_in_background(init=state is None, ppo=ppo_update is None, evaluate=evaluate is None)
         if state is None:
             state = ec.init()
             self.save_in_background(state, 0.0)

@@ -315,7 +315,6 @@ def test_ray_job_submit_runs_a_training_run(cfg, reference, tmp_path):
     except ImportError as err:
         pytest.skip(f"no job server in this Ray install (ray[default] missing: {err})")
     ray_bin = Path(sys.executable).with_name("ray")
-    gcs, dash, client, agent = (_free_port() for _ in range(4))
     temp = Path(f"/tmp/evj-{os.getpid()}")  # short: Ray's socket paths must fit in 107 bytes
     work = tmp_path / "src"  # what a user would upload: the package and its configs
     shutil.copytree(ROOT / "evoctl", work / "evoctl", ignore=shutil.ignore_patterns("__pycache__"))
@@ -324,15 +323,25 @@ def test_ray_job_submit_runs_a_training_run(cfg, reference, tmp_path):
     # The head's processes, and so the job's `python`, come from this interpreter's environment.
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PATH": f"{ray_bin.parent}{os.pathsep}{os.environ['PATH']}"}
     env.pop("RAY_ADDRESS", None)
-    head = [str(ray_bin), "start", "--head", f"--port={gcs}", "--num-cpus=2", "--dashboard-host=127.0.0.1",
-            f"--dashboard-port={dash}", f"--ray-client-server-port={client}", f"--dashboard-agent-listen-port={agent}",
-            f"--temp-dir={temp}", "--disable-usage-stats"]
     runtime_env = '{"env_vars": {"JAX_COMPILATION_CACHE_DIR": "%s"}}' % jax.config.jax_compilation_cache_dir
-    submit = [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}", f"--working-dir={work}",
-              f"--runtime-env-json={runtime_env}", "--", "python", "-m", "evoctl", "train", "configs/tiny.yaml",
-              "--run-dir", str(run_dir), "--set", OVERRIDES[0]]
     try:
-        subprocess.run(head, env=env, check=True, capture_output=True, timeout=120)
+        # Free ports are chosen, then bound by Ray's processes: under a full test run another test's Ray can take one
+        # in between, so a failed start gets fresh ports (and its output is shown if all three fail).
+        for attempt in range(3):
+            gcs, dash, client, agent = (_free_port() for _ in range(4))
+            head = [str(ray_bin), "start", "--head", f"--port={gcs}", "--num-cpus=2", "--dashboard-host=127.0.0.1",
+                    f"--dashboard-port={dash}", f"--ray-client-server-port={client}",
+                    f"--dashboard-agent-listen-port={agent}", f"--temp-dir={temp}", "--disable-usage-stats"]
+            started = subprocess.run(head, env=env, capture_output=True, text=True, timeout=120)
+            if started.returncode == 0:
+                break
+            _kill_processes_mentioning(str(temp), f":{gcs} ", f"--port={client} ")
+            shutil.rmtree(temp, ignore_errors=True)
+        else:
+            pytest.fail(f"ray start --head failed 3 times: {started.stdout[-1500:]} {started.stderr[-1500:]}")
+        submit = [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}", f"--working-dir={work}",
+                  f"--runtime-env-json={runtime_env}", "--", "python", "-m", "evoctl", "train", "configs/tiny.yaml",
+                  "--run-dir", str(run_dir), "--set", OVERRIDES[0]]
         job = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=480)
         assert job.returncode == 0 and "succeeded" in job.stdout + job.stderr, job.stdout[-3000:] + job.stderr[-3000:]
     finally:

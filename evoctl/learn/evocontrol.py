@@ -124,25 +124,28 @@ class EvoControl:
     def _init_jit(self) -> BackgroundCompiled:
         return BackgroundCompiled(jax.jit(self._init))
 
-    def compile_in_background(self, ppo: bool = True, es: bool = True) -> None:
-        """Start compiling this run's units in background threads (evoctl.learn.aot), for the shapes the run uses:
-        the initial state, and (`ppo`) the PPO update, (`es`) the ES evaluation of a chunk and PGPE's tell. The
-        training loop then finds each unit compiled, or waits for it; the ES units compile during the PPO phase."""
+    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True) -> None:
+        """Start compiling this process's units in background threads (evoctl.learn.aot), for the shapes the run
+        uses: the initial state (`init`: not for a resumed run), the PPO update (`ppo`: not when a Ray learner runs
+        it), the ES evaluation of a chunk (`evaluate`: not when Ray workers do) and PGPE's tell. The training loop then
+        finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
         units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
         del units  # built here, in this thread: cached_property is not thread-safe
-        self._init_jit.compile_in_background(lambda: ())
+        if init:
+            self._init_jit.compile_in_background(lambda: ())
         state = in_background(lambda: jax.eval_shape(self._init))
         if ppo and self.updates_per_section > 0:
             self._ppo_update.compile_in_background(lambda: (state.result(),))
-        if es and self.is_evocontrol and self.generations > 0:
-            def chunk_args():
-                x = jax.eval_shape(self._es_arrays, state.result())
-                indices = jax.ShapeDtypeStruct((self.chunk_size,), jnp.int32)
-                return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
-
+        if self.is_evocontrol and self.generations > 0:
             fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
-            self._evaluate_chunk.compile_in_background(chunk_args)
             self._tell.compile_in_background(lambda: (state.result(), fitness))
+            if evaluate:
+                def chunk_args():
+                    x = jax.eval_shape(self._es_arrays, state.result())
+                    indices = jax.ShapeDtypeStruct((self.chunk_size,), jnp.int32)
+                    return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
+
+                self._evaluate_chunk.compile_in_background(chunk_args)
 
     def _init(self) -> EvoState:
         run_key = jax.random.PRNGKey(self.cfg.seed)
