@@ -149,11 +149,17 @@ class Run:
     ) -> EvoState:
         """Run (or continue) to the end, checkpointing and logging as configured. `evaluate` and `ppo_update`
         are passed to `EvoControl.advance` (None: in-process)."""
+        # In-process units compile in the background: the ES ones while the PPO phase runs.
+        self.ec.compile_in_background(init=state is None, ppo=ppo_update is None, evaluate=evaluate is None)
+        try:
+            return self._train(state, evaluate, progress, extra_metrics, ppo_update)
+        finally:
+            self.ec.wait_for_compiles()
+
+    def _train(self, state, evaluate, progress, extra_metrics, ppo_update) -> EvoState:
         ec = self.ec
         start = time.monotonic()
         wall = lambda: self.wall_before + time.monotonic() - start
-        # In-process units compile in the background: the ES ones while the PPO phase runs.
-        ec.compile_in_background(init=state is None, ppo=ppo_update is None, evaluate=evaluate is None)
         if state is None:
             state = ec.init()
             self.save_in_background(state, 0.0)

@@ -107,6 +107,20 @@ def test_train_refuses_a_non_empty_run_dir(trained_run, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
+def test_training_returns_only_after_its_background_compiles(trained_run, tmp_path):
+    """Resuming a finished run starts background compiles that it never uses. A process that exits while XLA compiles
+    in a thread aborts (tried: "FATAL: exception not rethrown", exit 134), so `train` waits for every one of them."""
+    import shutil
+
+    shutil.copytree(trained_run, tmp_path / "done")
+    run, state, _ = Run.open(tmp_path / "done")
+    assert run.ec.progress(state)["phase"] == "done"
+    run.ec = EvoControl(run.ec.cfg, run.ec.bilevel)  # its own units: the shared instance compiled them long ago
+    run.train(state)
+    started = run.ec.__dict__["_background_compiles"]
+    assert len(started) >= 3 and all(f.done() for f in started)
+
+
 def test_eval_json(trained_run, capsys):
     assert main(["eval", str(trained_run), "--episodes", "8", "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

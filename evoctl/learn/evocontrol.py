@@ -131,21 +131,30 @@ class EvoControl:
         finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
         units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
         del units  # built here, in this thread: cached_property is not thread-safe
+        started = self.__dict__.setdefault("_background_compiles", [])
         if init:
-            self._init_jit.compile_in_background(lambda: ())
+            started.append(self._init_jit.compile_in_background(lambda: ()))
         state = in_background(lambda: jax.eval_shape(self._init))
+        started.append(state)
         if ppo and self.updates_per_section > 0:
-            self._ppo_update.compile_in_background(lambda: (state.result(),))
+            started.append(self._ppo_update.compile_in_background(lambda: (state.result(),)))
         if self.is_evocontrol and self.generations > 0:
             fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
-            self._tell.compile_in_background(lambda: (state.result(), fitness))
+            started.append(self._tell.compile_in_background(lambda: (state.result(), fitness)))
             if evaluate:
                 def chunk_args():
                     x = jax.eval_shape(self._es_arrays, state.result())
                     indices = jax.ShapeDtypeStruct((self.chunk_size,), jnp.int32)
                     return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
 
-                self._evaluate_chunk.compile_in_background(chunk_args)
+                started.append(self._evaluate_chunk.compile_in_background(chunk_args))
+
+    def wait_for_compiles(self) -> None:
+        """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
+        and a run can end, or stop, without calling some unit it compiled (a run resumed in its last ES phase never
+        runs PPO). Errors are not raised here: a unit that is called raises its own."""
+        for future in self.__dict__.get("_background_compiles", []):
+            future.exception()
 
     def _init(self) -> EvoState:
         run_key = jax.random.PRNGKey(self.cfg.seed)
