@@ -13,7 +13,8 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
                    vmap (evoctl does it once per episode)
   shared_weights   every member given the centre's weights (a plain, unbatched matmul per step)
   no_network       the same bi-level episodes with the PD law alone (the floor for this rollout structure)
-  physics_only     env.step with zero torque, vmapped over the generation's episodes (the ceiling at this batch)
+  physics_only     env.step with zero torque, vmapped over the generation's episodes (throughput.py's ceiling at
+                   this batch)
   precision_*      (--precision) `es` under jax.default_matmul_precision
 Writes OUT/profile_es-<device>[-TAG].json after every variant (a machine taken back mid-run keeps what was done).
 XLA flags (e.g. XLA_FLAGS=--xla_gpu_enable_command_buffer=...) are recorded in the JSON; use --tag to keep runs apart.
@@ -42,7 +43,7 @@ from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from throughput import device_name, timed, write_result  # noqa: E402
+from throughput import device_name, physics_loop, reset_states, timed, write_result  # noqa: E402
 
 
 def fitness_fn(ec: EvoControl, bl, members_of):
@@ -71,9 +72,9 @@ class HeldStateBiLevel(BiLevel):
         return super().high_level_step(carry, action, beta, record, hold=True)
 
 
-def with_solver_iterations(bl: BiLevel, iterations: int) -> BiLevel:
-    """bl with its environment rebuilt from the asset at another solver iteration cap."""
-    from evoctl.envs import base
+def with_solver_iterations(ec: EvoControl, iterations: int) -> BiLevel:
+    """The config's BiLevel with its environment rebuilt (same options) at another solver iteration cap."""
+    from evoctl.envs import base, make_env
 
     load = base.load_model
 
@@ -84,23 +85,10 @@ def with_solver_iterations(bl: BiLevel, iterations: int) -> BiLevel:
 
     base.load_model = patched
     try:
-        env = type(bl.env)(episode_steps=bl.env.episode_steps, timestep=float(bl.env.mj_model.opt.timestep))
+        env = make_env(ec.cfg)
     finally:
         base.load_model = load
-    return dataclasses.replace(bl, env=env)
-
-
-def physics_only(ec: EvoControl, episodes: int):
-    """jit(keys) -> final qpos: env.step with zero torque for an episode's steps, vmapped over `episodes`."""
-    env, steps = ec.bilevel.env, ec.bilevel.episode_steps
-
-    def one(key):
-        state = env.reset(key)
-        return jax.lax.scan(lambda s, _: (env.step(s, jnp.zeros(env.action_size)), None), state, None, length=steps)[0]
-
-    keys = jax.random.split(jax.random.PRNGKey(5), episodes)
-    fn = jax.jit(lambda k: jax.vmap(one)(k).pipeline_state.qpos)
-    return fn, keys
+    return dataclasses.replace(ec.bilevel, env=env)
 
 
 def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
@@ -159,7 +147,7 @@ def main(argv=None) -> int:
     builders = {
         "es": lambda: lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
         "held_state": lambda: fitness_fn(ec, HeldStateBiLevel(**fields), own),
-        "solver_loop": lambda: fitness_fn(ec, with_solver_iterations(bl, 100), own),
+        "solver_loop": lambda: fitness_fn(ec, with_solver_iterations(ec, 100), own),
         "unroll_2": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=2), own),
         "unroll_4": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=4), own),
         "pre_unravelled": lambda: fitness_fn(ec, bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
@@ -176,9 +164,9 @@ def main(argv=None) -> int:
     es = builders["es"]()
     reference = np.asarray(es(*args5))
     for name in wanted:
-        if name == "physics_only":
-            fn, keys = physics_only(ec, e.pop_size * e.rollouts)
-            first, best = timed(fn, keys)
+        if name == "physics_only":  # throughput.py's ceiling, at this generation's batch
+            states = reset_states(ec, e.pop_size * e.rollouts)
+            first, best = timed(physics_loop(ec, with_nn=False, steps=bl.episode_steps), states, x["center"])
             same = None
         else:
             fn = es if name == "es" else builders[name]()

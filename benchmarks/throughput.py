@@ -72,28 +72,40 @@ def timed(fn, *args, repeats: int = 3):
     return first, best
 
 
+def physics_loop(ec: EvoControl, with_nn: bool, steps: int):
+    """jit(states, flat) -> states: raw env.step under vmap for `steps` steps, no controller logic (zero torque), or
+    with beta_NN (parameters `flat`) evaluated each step."""
+    env, beta = ec.bilevel.env, ec.bilevel.beta
+
+    def run(states, flat):
+        params = beta.unravel(flat)  # once, outside the step loop, as the bi-level rollout does
+
+        def body(s, _):
+            if with_nn:
+                obs = jnp.concatenate([s.obs, jnp.zeros(beta.input_size - s.obs.shape[-1])])
+                u = beta.command(params, obs, jnp.zeros(1), jnp.zeros(1))
+            else:
+                u = jnp.zeros(1)
+            return env.step(s, u), None
+
+        return jax.vmap(lambda s: jax.lax.scan(body, s, None, length=steps)[0])(states)
+
+    return jax.jit(run)
+
+
+def reset_states(ec: EvoControl, batch: int):
+    env = ec.bilevel.env
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), batch))
+
+
 def ceiling(ec: EvoControl, batches: list[int], steps: int = 1000) -> list[dict]:
     """Raw mjx.step under vmap, no controller logic: the physics ceiling; and with beta_NN evaluated each step."""
-    env, beta = ec.bilevel.env, ec.bilevel.beta
-    flat = beta.init_flat(jax.random.PRNGKey(0))
+    flat = ec.bilevel.beta.init_flat(jax.random.PRNGKey(0))
     rows = []
     for with_nn in (False, True):
-        def run(states, flat):
-            params = beta.unravel(flat)  # once, outside the step loop, as the bi-level rollout does
-
-            def body(s, _):
-                if with_nn:
-                    obs = jnp.concatenate([s.obs, jnp.zeros(beta.input_size - s.obs.shape[-1])])
-                    u = beta.command(params, obs, jnp.zeros(1), jnp.zeros(1))
-                else:
-                    u = jnp.zeros(1)
-                return env.step(s, u), None
-
-            return jax.vmap(lambda s: jax.lax.scan(body, s, None, length=steps)[0])(states)
-
-        fn = jax.jit(run)
+        fn = physics_loop(ec, with_nn, steps)
         for b in batches:
-            states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), b))
+            states = reset_states(ec, b)
             first, best = timed(fn, states, flat)
             rows.append({"beta_nn": with_nn, "batch": b, "steps_per_s": b * steps / best, "compile_s": first - best})
             print(f"  ceiling{' +beta_NN' if with_nn else ''} batch {b}: {b * steps / best:,.0f} steps/s")

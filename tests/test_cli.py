@@ -117,7 +117,7 @@ def test_training_returns_only_after_its_background_compiles(trained_run, tmp_pa
     assert run.ec.progress(state)["phase"] == "done"
     run.ec = EvoControl(run.ec.cfg, run.ec.bilevel)  # its own units: the shared instance compiled them long ago
     run.train(state)
-    started = run.ec.__dict__["_background_compiles"]
+    started = run.ec._background_compiles
     assert len(started) >= 3 and all(f.done() for f in started)
 
 
@@ -199,11 +199,13 @@ def test_kill_during_a_checkpoint_write(tmp_path, uninterrupted, monkeypatch):
 
 def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted, monkeypatch):
     """The loop hands a checkpoint to the writer thread and runs the next unit: the writer here waits for that
-    unit's progress report (it would time out if the loop waited for the write), and the run's bits are unchanged."""
+    unit's progress report (it would time out if the loop waited for the write). Every unit ran the executable
+    compiled in the background (nothing went through jit), and the run's bits are those of `EvoControl.run`."""
     import threading
 
     reference, cfg = uninterrupted
     run = Run.create(tmp_path / "run", cfg)
+    run.ec = EvoControl(cfg, run.ec.bilevel)  # its own units, so the check below sees only this run's compiles
     next_unit_ran, overlapped = threading.Event(), []
     real_write = run._write
 
@@ -215,6 +217,8 @@ def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted,
     monkeypatch.setattr(run, "_write", slow_write)
     final = run.train(progress=lambda info: next_unit_ran.set())
     assert len(overlapped) > 3 and all(overlapped), "each write overlapped the unit after it"
+    units = run.ec._init_jit, run.ec._ppo_update, run.ec._evaluate_chunk, run.ec._tell
+    assert [u.jitted._cache_size() for u in units] == [0, 0, 0, 0], "the loop ran the background-compiled units"
     assert_same_bits(reference, final)
     _, state, _ = Run.open(tmp_path / "run")
     assert_same_bits(reference, state)

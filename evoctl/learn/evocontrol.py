@@ -131,7 +131,7 @@ class EvoControl:
         finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
         units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
         del units  # built here, in this thread: cached_property is not thread-safe
-        started = self.__dict__.setdefault("_background_compiles", [])
+        started = self._background_compiles
         if init:
             started.append(self._init_jit.compile_in_background(lambda: ()))
         state = in_background(lambda: jax.eval_shape(self._init))
@@ -153,8 +153,12 @@ class EvoControl:
         """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
         and a run can end, or stop, without calling some unit it compiled (a run resumed in its last ES phase never
         runs PPO). Errors are not raised here: a unit that is called raises its own."""
-        for future in self.__dict__.get("_background_compiles", []):
+        for future in self._background_compiles:
             future.exception()
+
+    @cached_property
+    def _background_compiles(self) -> list:
+        return []
 
     def _init(self) -> EvoState:
         run_key = jax.random.PRNGKey(self.cfg.seed)
