@@ -11,7 +11,9 @@ counts from the training loop's start):
   first_es_s        the first ES generation, which includes compiling the evaluation and PGPE's tell
   ppo_median_s, es_median_s and their counts: the steady state
   after_loop_s      the last unit's row to process exit: final checkpoint, metrics, interpreter teardown
-Writes OUT/paper_run-<device>.json after each run.
+Writes OUT/paper_run-<device>.json after each run. With --log-compiles, each run's output is kept beside it
+(OUT/paper_run-<device>-<cache>.log) with JAX's compile log and start-up marks, each line stamped with the seconds
+since the process started: where the time before the loop and in the first units goes.
 """
 
 from __future__ import annotations
@@ -46,14 +48,36 @@ def unit_times(run_dir: Path) -> dict:
     return {"loop_start_unix": loop_start, "last_unix": units[-1]["unix"], "units": out}
 
 
-def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path) -> dict:
+# `python -m evoctl`, with JAX's compile log on and stamped (seconds since the interpreter started), and marks for
+# the start-up steps that log nothing themselves.
+_LOGGED_MAIN = """
+import logging, sys, time
+start = time.time()
+logging.basicConfig(level=logging.WARNING, format="%(relativeCreated)9.0f ms %(threadName)s: %(message)s")
+mark = lambda what: logging.warning("[start-up] %s", what)
+import jax
+mark("jax imported")
+jax.devices()
+mark("backend up: " + jax.devices()[0].device_kind)
+from evoctl.cli import main
+mark("evoctl imported")
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path, log: Path | None = None) -> dict:
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir)
-    cmd = [sys.executable, "-m", "evoctl", "train", config, "--in-process", "--run-dir", str(run_dir)]
+    if log is not None:
+        env["JAX_LOG_COMPILES"] = "1"
+    entry = ["-c", _LOGGED_MAIN] if log is not None else ["-m", "evoctl"]
+    cmd = [sys.executable, *entry, "train", config, "--in-process", "--run-dir", str(run_dir)]
     for o in overrides:
         cmd += ["--set", o]
     launched = time.time()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     exited = time.time()
+    if log is not None:
+        log.write_text(f"$ {' '.join(cmd[:1] + cmd[3:])}\n{proc.stdout}\n--- stderr ---\n{proc.stderr}")
     if proc.returncode != 0:
         raise SystemExit(f"evoctl train failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
     t = unit_times(run_dir)
@@ -80,18 +104,21 @@ def main(argv=None) -> int:
                     help="cold: a fresh compilation cache; warm: the cache the previous run filled")
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("--keep-runs", default=None, help="put the run directories here (default: a temporary one)")
+    ap.add_argument("--log-compiles", action="store_true", help="keep each run's output, with JAX's compile log")
     args = ap.parse_args(argv)
     import jax
 
     result = {"device": device_name(), "jax": jax.__version__, "config": args.config, "overrides": args.overrides,
               "runs": []}
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         cache = str(Path(tmp) / "jax-cache")
         runs = Path(args.keep_runs or tmp)
         for i, kind in enumerate(args.runs):
             if kind == "cold" and i > 0:
                 cache = str(Path(tmp) / f"jax-cache-{i}")
-            r = {"cache": kind, **one_run(args.config, args.overrides, cache, runs / f"run-{i}-{kind}")}
+            log = Path(args.out) / f"paper_run-{result['device']}-{kind}.log" if args.log_compiles else None
+            r = {"cache": kind, **one_run(args.config, args.overrides, cache, runs / f"run-{i}-{kind}", log)}
             result["runs"].append(r)
             print(f"{kind} cache: {r['total_s']:.1f} s = {r['before_loop_s']:.1f} before the loop + {r['loop_s']:.1f} "
                   f"loop + {r['after_loop_s']:.1f} after; first PPO {r['first_ppo_s']:.1f} s, first ES "

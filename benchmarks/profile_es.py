@@ -15,6 +15,8 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
   no_network       the same bi-level episodes with the PD law alone (the floor for this rollout structure)
   physics_only     env.step with zero torque, vmapped over the generation's episodes (throughput.py's ceiling at
                    this batch)
+  ppo              not a generation: one PPO update at the config's sizes (EvoControl._ppo_update), for comparing
+                   XLA flags on both units in one process (its seconds are per update)
   precision_*      (--precision) `es` under jax.default_matmul_precision
 Writes OUT/profile_es-<device>[-TAG].json after every variant (a machine taken back mid-run keeps what was done).
 XLA flags (e.g. XLA_FLAGS=--xla_gpu_enable_command_buffer=...) are recorded in the JSON; use --tag to keep runs apart.
@@ -115,7 +117,7 @@ def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
 
 
 ALL_VARIANTS = ("es", "held_state", "solver_loop", "unroll_2", "unroll_4", "pre_unravelled", "shared_weights", "no_network",
-                "physics_only")
+                "physics_only", "ppo")
 
 
 def main(argv=None) -> int:
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--variants", default=",".join(ALL_VARIANTS), help="comma-separated, from: " + " ".join(ALL_VARIANTS))
     ap.add_argument("--precision", action="store_true", help="also time `es` at three matmul precisions")
-    ap.add_argument("--trace", action="store_true", help="also record and summarise a device trace of `es`")
+    ap.add_argument("--trace", action="store_true", help="also record and summarise a device trace of `es` (and of the PPO update, with `ppo`)")
     ap.add_argument("--tag", default="", help="suffix of the output file's name")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
@@ -134,7 +136,7 @@ def main(argv=None) -> int:
     cfg = load_config("configs/reacher1d.yaml", args.overrides)
     ec = EvoControl.from_config(cfg)
     e = cfg.es
-    state = ec.init()
+    ppo_state = state = ec.init()
     state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
     x = ec.es_inputs(state)
     idx = np.arange(e.pop_size, dtype=np.int32)
@@ -168,6 +170,15 @@ def main(argv=None) -> int:
             states = reset_states(ec, e.pop_size * e.rollouts)
             first, best = timed(physics_loop(ec, with_nn=False, steps=bl.episode_steps), states, x["center"])
             same = None
+        elif name == "ppo":
+            first, best = timed(lambda s: ec._ppo_update(s)[0], ppo_state)
+            p = cfg.ppo
+            result["variants"][name] = {"seconds": best, "hl_steps_per_s": p.num_envs * p.num_steps / best,
+                                        "low_level_steps": p.num_envs * p.num_steps * bl.G, "compile_s": first - best}
+            print(f"  {name:<16} {best:8.3f} s per update ({p.num_envs} envs x {p.num_steps} x {bl.G} steps; "
+                  f"compile {first - best:.1f} s)")
+            write_result(args.out, stem, result)
+            continue
         else:
             fn = es if name == "es" else builders[name]()
             first, best = timed(fn, *args5)
@@ -185,16 +196,18 @@ def main(argv=None) -> int:
         result["variants"][f"precision_{precision}"] = {"seconds": best, "steps_per_s": steps / best,
                                                       "max_abs_fitness_diff": diff}
         print(f"  precision {precision:<14} {best:8.3f} s  max |fitness - es| {diff:.2e}")
-    if args.trace:
+    traced = {"trace": (lambda: es(*args5), bl.horizon * bl.G)}
+    if "ppo" in wanted:  # sequential low-level steps of one update: its rollout's
+        traced["trace_ppo"] = (lambda: ec._ppo_update(ppo_state)[0], cfg.ppo.num_steps * bl.G)
+    for key, (fn, serial_steps) in traced.items() if args.trace else ():
         with tempfile.TemporaryDirectory() as d:
             with jax.profiler.trace(d, create_perfetto_trace=True):
-                jax.block_until_ready(es(*args5))
-            result["trace"] = summarise_trace(Path(d))
-        t = result["trace"]
+                jax.block_until_ready(fn())
+            result[key] = t = summarise_trace(Path(d))
         if "top" in t:
-            per_step = t["launches"] / (bl.horizon * bl.G)
-            print(f"  trace: {t['launches']} launches ({per_step:.0f} per low-level step) of {t['kernels']} kernels, "
-                  f"{t['device_busy_us'] / 1e6:.3f} s busy of {t['device_span_us'] / 1e6:.3f} s; memcpy {t['memcpy_launches']}")
+            print(f"  {key}: {t['launches']} launches ({t['launches'] / serial_steps:.0f} per sequential low-level "
+                  f"step) of {t['kernels']} kernels, {t['device_busy_us'] / 1e6:.3f} s busy of "
+                  f"{t['device_span_us'] / 1e6:.3f} s; memcpy {t['memcpy_launches']}")
             for row in t["top"][:15]:
                 print(f"    {row['share']:6.1%} {row['launches']:7d}x  {row['name']}")
     write_result(args.out, stem, result)
