@@ -43,7 +43,7 @@ def _scalars(metrics: dict) -> dict:
 
 def state_template(ec: EvoControl):
     """The state's structure, shapes and dtypes, without running anything (to load checkpoints into)."""
-    return jax.eval_shape(ec.init)
+    return ec.state_shapes()
 
 
 class Run:

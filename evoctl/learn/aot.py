@@ -1,7 +1,9 @@
 """Compiling a run's units ahead of time, in background threads, so later units compile while earlier ones run.
 
 XLA compiles outside the GIL, so a thread that lowers and compiles the ES evaluation while the main thread runs the
-PPO phase takes that compile off the run's critical path (on a GPU host, tens of seconds of a cold start).
+PPO phase takes that compile off the run's critical path (on a GPU host, tens of seconds of a cold start). Where a
+program cache is configured (evoctl.learn.programs), a unit's lowered program comes from disk and tracing is
+skipped too.
 """
 
 from __future__ import annotations
@@ -9,6 +11,10 @@ from __future__ import annotations
 import threading
 from concurrent.futures import Future
 from typing import Callable
+
+import jax
+
+from evoctl.learn.programs import NotExportable, Program, ProgramCache, export_flat, rebuild
 
 
 def in_background(fn: Callable) -> Future:
@@ -25,23 +31,86 @@ def in_background(fn: Callable) -> Future:
     return future
 
 
-class BackgroundCompiled:
-    """A jitted function that can be compiled for one signature ahead of time. Calls with that signature run the
-    compiled executable (waiting for it if it is still compiling; a failed compile raises there); calls with any other
-    signature go through jit. Both run the same XLA program, so the results are the same bits."""
+class Once:
+    """`fn()` computed at most once, by whichever thread asks first; the others wait for it."""
 
-    def __init__(self, jitted):
+    def __init__(self, fn: Callable):
+        self._fn, self._lock, self._done, self._value = fn, threading.Lock(), False, None
+
+    def __call__(self):
+        with self._lock:
+            if not self._done:
+                self._value, self._done = self._fn(), True
+            return self._value
+
+
+class _FlatExecutable:
+    """A compiled exported program (flat arrays -> flat arrays), called with and returning pytrees."""
+
+    def __init__(self, program: Program, state_treedef: Callable | None):
+        self.program = program
+        self.state_treedef = state_treedef
+        self.compiled = jax.jit(program.exported.call).lower(*program.exported.in_avals).compile()
+
+    def __call__(self, *args):
+        leaves = jax.tree_util.tree_leaves(args)
+        if len(leaves) != len(self.program.exported.in_avals):
+            raise TypeError("not the signature this program was exported for")
+        out = self.compiled(*leaves)  # raises TypeError for other shapes or dtypes
+        out_tree = rebuild(self.program.output, [jax.tree_util.tree_structure(a) for a in args], self.state_treedef)
+        return jax.tree_util.tree_unflatten(out_tree, out)
+
+
+class BackgroundCompiled:
+    """A jitted function compiled for one signature: ahead of time, in the background (`compile_in_background`), or
+    at its first call. Calls with that signature run the compiled executable (waiting for it if it is still compiling;
+    a failed compile raises there); calls with any other signature go through jit.
+
+    With a `name`, and a program cache configured (`ProgramCache.default`), the program is the one stored under
+    (name, key()) when there is one, else it is exported and stored: a warm process skips tracing. Cold or warm, it
+    is the same program. `state_treedef()` gives the run state's structure, for outputs that are a state but match
+    no argument (the initial state)."""
+
+    def __init__(self, jitted, name: str | None = None, key: Callable[[], str] | None = None,
+                 state_treedef: Callable | None = None):
         self.jitted = jitted
+        self.name, self.key, self.state_treedef = name, key, state_treedef
         self._compiled: Future | None = None
+        self._lock = threading.Lock()
 
     def compile_in_background(self, abstract_args: Callable[[], tuple]) -> Future:
         """Start compiling for the signature `abstract_args()` gives (arrays or jax.ShapeDtypeStruct trees; it is
-        called in the background thread, so it may wait for other background work). Idempotent."""
-        if self._compiled is None:
-            self._compiled = in_background(lambda: self.jitted.lower(*abstract_args()).compile())
-        return self._compiled
+        called in the background thread, so it may wait for other background work, and it is not called at all when
+        the program comes from the cache). Idempotent."""
+        with self._lock:
+            if self._compiled is None:
+                self._compiled = in_background(lambda: self._compile(abstract_args))
+            return self._compiled
+
+    def _compile(self, abstract_args: Callable[[], tuple]):
+        programs = ProgramCache.default() if self.name is not None else None
+        if programs is None:
+            return self.jitted.lower(*abstract_args()).compile()
+        key = self.key() if self.key is not None else ""
+        program = programs.load(self.name, key)
+        if program is None:
+            args = abstract_args()
+            try:
+                program = export_flat(self.jitted, args, self.state_treedef)
+            except NotExportable:
+                return self.jitted.lower(*args).compile()
+            programs.store(self.name, key, program)
+        return _FlatExecutable(program, self.state_treedef)
 
     def __call__(self, *args):
+        if self._compiled is None and self.name is not None and ProgramCache.default() is not None:
+            with self._lock:  # the first call compiles its own signature through the program cache
+                if self._compiled is None:
+                    self._compiled = Future()
+                    try:
+                        self._compiled.set_result(self._compile(lambda: args))
+                    except BaseException as err:  # noqa: BLE001 - raised below, and at every later call
+                        self._compiled.set_exception(err)
         if self._compiled is not None:
             compiled = self._compiled.result()
             try:

@@ -37,7 +37,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo
-from evoctl.learn.aot import BackgroundCompiled, in_background
+from evoctl.learn.aot import BackgroundCompiled, Once, in_background
 
 PPO_PHASE, ES_PHASE, DONE = 0, 1, 2
 PHASE_NAMES = {PPO_PHASE: "ppo", ES_PHASE: "es", DONE: "done"}
@@ -122,7 +122,28 @@ class EvoControl:
 
     @cached_property
     def _init_jit(self) -> BackgroundCompiled:
-        return BackgroundCompiled(jax.jit(self._init))
+        return self._unit("init", self._init)
+
+    def _unit(self, name: str, fn: Callable) -> BackgroundCompiled:
+        """A compiled unit whose lowered program is cached on disk under its name and this run's config."""
+        return BackgroundCompiled(jax.jit(fn), name, self._program_key, self._state_treedef)
+
+    def _program_key(self) -> str:
+        # Everything traced into the units; service, checkpoint and eval settings are not (a run resumed with other
+        # workers or checkpoint settings finds its programs).
+        data = self.cfg.model_dump(mode="json")
+        for untraced in ("service", "checkpoint", "eval"):
+            data.pop(untraced)
+        return json.dumps(data, sort_keys=True)
+
+    @cached_property
+    def state_shapes(self) -> Callable:
+        """`state_shapes()`: the state's structure, shapes and dtypes (tracing the initial state once per process,
+        whichever thread asks first)."""
+        return Once(lambda: jax.eval_shape(self._init))
+
+    def _state_treedef(self):
+        return jax.tree_util.tree_structure(self.state_shapes())
 
     def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True) -> None:
         """Start compiling this process's units in background threads (evoctl.learn.aot), for the shapes the run
@@ -130,20 +151,20 @@ class EvoControl:
         it), the ES evaluation of a chunk (`evaluate`: not when Ray workers do) and PGPE's tell. The training loop then
         finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
         units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
+        state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
         del units  # built here, in this thread: cached_property is not thread-safe
         started = self._background_compiles
         if init:
             started.append(self._init_jit.compile_in_background(lambda: ()))
-        state = in_background(lambda: jax.eval_shape(self._init))
-        started.append(state)
+            started.append(in_background(state))  # the initial state's structure, while its program loads
         if ppo and self.updates_per_section > 0:
-            started.append(self._ppo_update.compile_in_background(lambda: (state.result(),)))
+            started.append(self._ppo_update.compile_in_background(lambda: (state(),)))
         if self.is_evocontrol and self.generations > 0:
             fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
-            started.append(self._tell.compile_in_background(lambda: (state.result(), fitness)))
+            started.append(self._tell.compile_in_background(lambda: (state(), fitness)))
             if evaluate:
                 def chunk_args():
-                    x = jax.eval_shape(self._es_arrays, state.result())
+                    x = jax.eval_shape(self._es_arrays, state())
                     indices = jax.ShapeDtypeStruct((self.chunk_size,), jnp.int32)
                     return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
 
@@ -239,7 +260,7 @@ class EvoControl:
             new_ppo, metrics = self.ppo.update(state.ppo, self.beta(state))
             return state.replace(ppo=new_ppo, step=state.step + 1), metrics
 
-        return BackgroundCompiled(jax.jit(update))
+        return self._unit("ppo_update", update)
 
     @cached_property
     def _tell(self) -> Callable:
@@ -260,7 +281,7 @@ class EvoControl:
             )
             return state, metrics
 
-        return BackgroundCompiled(jax.jit(tell))
+        return self._unit("tell", tell)
 
     def gen_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 3), state.section, state.step)
@@ -285,7 +306,7 @@ class EvoControl:
             keys = self.episode_keys(gen_key)
             return jax.vmap(member_fitness, in_axes=(0, None, None, None))(members, keys, rho_params, alpha)
 
-        return BackgroundCompiled(jax.jit(chunk_fitness))
+        return self._unit("evaluate_chunk", chunk_fitness)
 
     @property
     def chunk_size(self) -> int:

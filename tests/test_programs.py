@@ -1,0 +1,151 @@
+"""Lowered programs on disk: a warm process runs the stored program without tracing, with the same bits; a damaged
+or mismatched file is never used."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from evoctl.learn import aot, programs
+from evoctl.learn.aot import BackgroundCompiled
+from evoctl.learn.programs import ProgramCache
+
+
+@struct.dataclass
+class Counter:
+    x: jax.Array
+    n: jax.Array
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    store = ProgramCache(tmp_path / "programs")
+    monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: store))
+    return store
+
+
+def same_bits(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+    )
+
+
+def make_unit(traces, key="k"):
+    def step(state, scale):
+        traces.append("step")
+        x = jnp.sin(state.x) * scale
+        return state.replace(x=x, n=state.n + 1), {"norm": jnp.linalg.norm(x), "first": x[0]}
+
+    return BackgroundCompiled(jax.jit(step), "step", lambda: key)
+
+
+STATE = Counter(jnp.linspace(0.0, 1.0, 5, dtype=jnp.float32), jnp.int32(0))
+
+
+def test_a_stored_program_runs_in_a_new_process_without_tracing(cache):
+    traces = []
+    reference = jax.jit(make_unit([]).jitted.__wrapped__)(STATE, 2.0)
+    first = make_unit(traces)(STATE, 2.0)
+    assert traces == ["step"] and len(list(cache.dir.glob("step-*.exported"))) == 1
+
+    traces.clear()
+    warm = make_unit(traces)  # what a fresh process builds: a new unit, nothing traced yet
+    out = warm(STATE, 2.0)
+    assert traces == [], "the stored program ran; the function was not traced"
+    assert isinstance(out[0], Counter) and set(out[1]) == {"norm", "first"}
+    assert same_bits(out, first) and same_bits(out, reference)
+    assert isinstance(warm._compiled.result(), aot._FlatExecutable)
+
+
+def test_background_compile_loads_the_program_without_asking_for_abstract_args(cache):
+    make_unit([])(STATE, 2.0)
+    traces, asked = [], []
+    warm = make_unit(traces)
+    warm.compile_in_background(lambda: asked.append(1) or (STATE, 2.0)).result(timeout=60)
+    assert asked == [] and traces == []
+    assert same_bits(warm(STATE, 2.0), make_unit([])(STATE, 2.0))
+
+
+def test_another_key_or_a_damaged_file_is_traced_again(cache):
+    make_unit([])(STATE, 2.0)
+    traces = []
+    make_unit(traces, key="other config")(STATE, 2.0)
+    assert traces == ["step"], "a program is only found under its whole key"
+
+    for path in cache.dir.glob("step-*.exported"):
+        path.write_bytes(b"\0garbage" * 10)
+    traces.clear()
+    out = make_unit(traces)(STATE, 2.0)
+    assert traces == ["step"] and same_bits(out, jax.jit(make_unit([]).jitted.__wrapped__)(STATE, 2.0))
+    traces.clear()
+    make_unit(traces)(STATE, 2.0)
+    assert traces == [], "the damaged program was replaced"
+
+
+def test_other_signatures_still_go_through_jit(cache):
+    unit = make_unit([])
+    unit(STATE, 2.0)
+    longer = Counter(jnp.ones(7, jnp.float32), jnp.int32(3))
+    out = unit(longer, 2.0)
+    assert out[0].x.shape == (7,) and unit.jitted._cache_size() == 1
+
+
+def test_an_output_with_the_run_state_structure_is_rebuilt_from_it(cache):
+    structure = jax.tree_util.tree_structure(STATE)
+
+    def fresh():
+        return Counter(jnp.zeros(5, jnp.float32), jnp.int32(7))
+
+    cold = BackgroundCompiled(jax.jit(fresh), "fresh", lambda: "k", lambda: structure)()
+    warm_unit = BackgroundCompiled(jax.jit(fresh), "fresh", lambda: "k", lambda: structure)
+    warm = warm_unit()
+    assert isinstance(warm_unit._compiled.result(), aot._FlatExecutable)
+    assert isinstance(warm, Counter) and same_bits(warm, cold)
+
+
+def test_describe_refuses_a_structure_it_cannot_spell():
+    tree = jax.tree_util.tree_structure(STATE)
+    with pytest.raises(programs.NotExportable):
+        programs.describe(tree, [], None)
+    desc = programs.describe(jax.tree_util.tree_structure((STATE, {"a": 1, "b": [2, None]})), [tree], None)
+    assert desc == {"tuple": [{"arg": 0}, {"dict": {"a": "leaf", "b": {"list": ["leaf", None]}}}]}
+
+
+def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cache, monkeypatch):
+    """The run's four units, exported by one EvoControl and loaded by a second (as a new process would): the second
+    traces neither the PPO update nor an episode, and every output has the first one's bits."""
+    from evoctl.config import load_config
+    from evoctl.control.bilevel import BiLevel
+    from evoctl.control.methods import build_bilevel
+    from evoctl.learn import ppo
+    from evoctl.learn.evocontrol import EvoControl
+
+    traced = []
+    for cls, name in ((ppo.PPO, "update"), (BiLevel, "episode_return")):
+        real = getattr(cls, name)
+        monkeypatch.setattr(cls, name, lambda *a, _real=real, _name=name, **k: traced.append(_name) or _real(*a, **k))
+
+    cfg = load_config("configs/tiny.yaml")
+
+    def run_units(ec):
+        ec.compile_in_background()
+        state = ec.init()
+        state, ppo_metrics = ec._ppo_update(state)
+        es_state = ec._to_es_jit(state.replace(alpha=jnp.float32(0.5)))
+        fitness = ec.evaluate_slice(ec.es_inputs(es_state), 0, cfg.es.pop_size)
+        told, tell_metrics = ec._tell(es_state, jnp.asarray(fitness))
+        ec.wait_for_compiles()
+        return state, ppo_metrics, fitness, told, tell_metrics
+
+    first = run_units(EvoControl(cfg, build_bilevel(cfg)))
+    assert {"update", "episode_return"} <= set(traced)
+    traced.clear()
+    second_ec = EvoControl(cfg, build_bilevel(cfg))
+    second = run_units(second_ec)
+    assert traced == [], "nothing of the units was traced in the warm process"
+    units = second_ec._init_jit, second_ec._ppo_update, second_ec._evaluate_chunk, second_ec._tell
+    assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
+    assert same_bits(first, second)
+    assert np.unique(np.asarray(first[2])).size > 1, "members differ at alpha = 0.5: a real generation was compared"
