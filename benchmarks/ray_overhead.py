@@ -78,6 +78,11 @@ def main(argv=None) -> int:
     # neighbours, not Ray, so the workers here run at the driver's priority.
     os.environ.setdefault("RAY_worker_niceness", "0")
     sizes = sorted(set(args.workers))
+    # The driver compiles first, so the workers load its stored program and compiled executable instead of all
+    # tracing and compiling the same chunk at once (with 15 workers on 16 cores that alone took minutes).
+    t = time.perf_counter()
+    ec.evaluate_slice(inputs, 0, pop)
+    print(f"in-process compile and first generation: {time.perf_counter() - t:.1f} s", flush=True)
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
     pools = {n: ESWorkerPool(cfg, workers=n) for n in sizes}
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}

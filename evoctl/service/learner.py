@@ -22,7 +22,8 @@ from evoctl.service.workers import WORKER_GPUS, actor_env
 class PPOLearner:
     def __init__(self, cfg: dict):
         self.ec = EvoControl.from_config(from_dict(cfg))
-        self.ec._ppo_update.lower(jax.eval_shape(self.ec.init)).compile()  # compile from shapes, now
+        # Compile now, from shapes (or load the stored program): a learner that answers is ready to update.
+        self.ec._ppo_update.compile_in_background(lambda: (self.ec.state_shapes(),)).result()
 
     def update(self, state):
         """(state, metrics) after one PPO update; numpy in, numpy out (no jax.Array crosses the object store)."""

@@ -120,7 +120,7 @@ class ESWorker:
         self.ec = EvoControl.from_config(from_dict(cfg))
         # Compile now with inputs of the right shapes (the values do not matter): a worker that answers `info` is
         # ready to evaluate at full speed.
-        zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(self.ec.init))
+        zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.ec.state_shapes())
         self.ec.evaluate_slice(self.ec.es_inputs(zeros), 0, min(self.ec.cfg.es.chunk, self.ec.cfg.es.pop_size))
 
     def info(self) -> dict:
