@@ -8,6 +8,10 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
   es               the generation as evoctl runs it (EvoControl._evaluate_chunk, one chunk = the population)
   held_state       the physics state held (copied) every step past the episode's end, as evoctl did before
   solver_loop      the asset's solver at MuJoCo's default of 100 iterations (a while loop), as evoctl had before
+  sparse_jacobian  the asset with jacobian="sparse": MJX factors the mass matrix with plain array ops instead of
+                   a batched Cholesky (cuSOLVER on a GPU) and two triangular solves per step
+  cg_solver        the asset with solver="CG": no Cholesky of the constraint Hessian (Newton's) per step; not
+                   MuJoCo's default solver, so not bitwise (the fitness difference is reported)
   unroll_2/4       the low-level loop unrolled 2 / 4 steps per compiled iteration
   pre_unravelled   each member's flat vector turned into layer matrices once per generation, before the episode
                    vmap (evoctl does it once per episode)
@@ -37,6 +41,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from evoctl.config import load_config
@@ -74,15 +79,16 @@ class HeldStateBiLevel(BiLevel):
         return super().high_level_step(carry, action, beta, record, hold=True)
 
 
-def with_solver_iterations(ec: EvoControl, iterations: int) -> BiLevel:
-    """The config's BiLevel with its environment rebuilt (same options) at another solver iteration cap."""
+def with_model_options(ec: EvoControl, **options) -> BiLevel:
+    """The config's BiLevel with its environment rebuilt (same env options) from the asset with other `mjOption`s."""
     from evoctl.envs import base, make_env
 
     load = base.load_model
 
     def patched(asset, brax_custom=True):
         model = load(asset, brax_custom)
-        model.opt.iterations = iterations
+        for name, value in options.items():
+            setattr(model.opt, name, value)
         return model
 
     base.load_model = patched
@@ -116,7 +122,7 @@ def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
             "top": [{"name": n[:120], "us": total[n], "launches": count[n], "share": total[n] / busy} for n in rows]}
 
 
-ALL_VARIANTS = ("es", "held_state", "solver_loop", "unroll_2", "unroll_4", "pre_unravelled", "shared_weights", "no_network",
+ALL_VARIANTS = ("es", "held_state", "solver_loop", "sparse_jacobian", "cg_solver", "unroll_2", "unroll_4", "pre_unravelled", "shared_weights", "no_network",
                 "physics_only", "ppo")
 
 
@@ -149,7 +155,9 @@ def main(argv=None) -> int:
     builders = {
         "es": lambda: lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
         "held_state": lambda: fitness_fn(ec, HeldStateBiLevel(**fields), own),
-        "solver_loop": lambda: fitness_fn(ec, with_solver_iterations(ec, 100), own),
+        "solver_loop": lambda: fitness_fn(ec, with_model_options(ec, iterations=100), own),
+        "sparse_jacobian": lambda: fitness_fn(ec, with_model_options(ec, jacobian=mujoco.mjtJacobian.mjJAC_SPARSE), own),
+        "cg_solver": lambda: fitness_fn(ec, with_model_options(ec, solver=mujoco.mjtSolver.mjSOL_CG), own),
         "unroll_2": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=2), own),
         "unroll_4": lambda: fitness_fn(ec, dataclasses.replace(bl, unroll=4), own),
         "pre_unravelled": lambda: fitness_fn(ec, bl, lambda c, s, k: (jax.vmap(beta.unravel)(members(c, s, k)), 0)),
@@ -169,7 +177,7 @@ def main(argv=None) -> int:
         if name == "physics_only":  # throughput.py's ceiling, at this generation's batch
             states = reset_states(ec, e.pop_size * e.rollouts)
             first, best = timed(physics_loop(ec, with_nn=False, steps=bl.episode_steps), states, x["center"])
-            same = None
+            same = diff = None
         elif name == "ppo":
             first, best = timed(lambda s: ec._ppo_update(s)[0], ppo_state)
             p = cfg.ppo
@@ -182,11 +190,13 @@ def main(argv=None) -> int:
         else:
             fn = es if name == "es" else builders[name]()
             first, best = timed(fn, *args5)
-            same = None if name == "shared_weights" else bool(np.array_equal(np.asarray(fn(*args5)), reference))
+            fitness = np.asarray(fn(*args5))
+            same = None if name == "shared_weights" else bool(np.array_equal(fitness, reference))
+            diff = None if same in (None, True) else float(np.max(np.abs(fitness - reference)))
         result["variants"][name] = {"seconds": best, "steps_per_s": steps / best, "compile_s": first - best,
-                                    "bitwise_es": same}
+                                    "bitwise_es": same, **({"max_abs_fitness_diff": diff} if diff is not None else {})}
         print(f"  {name:<16} {best:8.3f} s  {steps / best:14,.0f} steps/s  (compile {first - best:.1f} s)"
-              + ("" if same is None else f"  bitwise = es: {same}"))
+              + ("" if same is None else f"  bitwise = es: {same}") + (f" (max |diff| {diff:.2e})" if diff else ""))
         write_result(args.out, stem, result)
     for precision in ("bfloat16", "tensorfloat32", "float32") if args.precision else ():
         with jax.default_matmul_precision(precision):
