@@ -19,7 +19,9 @@ argument (a training state in, a training state out) or of the run's state recor
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
+import logging
 import os
 import tempfile
 from dataclasses import dataclass
@@ -119,7 +121,9 @@ class ProgramCache:
         """Beside JAX's persistent cache, when one is configured (the CLI configures it; EVOCTL_COMPILATION_CACHE=off
         turns both off); None otherwise."""
         cache = jax.config.jax_compilation_cache_dir
-        return cls(Path(cache) / SUBDIR) if cache else None
+        if not cache or importlib.util.find_spec("flatbuffers") is None:  # jax.export's serialiser (a pinned dependency)
+            return None
+        return cls(Path(cache) / SUBDIR)
 
     def _paths(self, name: str, key: str) -> tuple[Path, Path]:
         digest = hashlib.sha256(f"{name}\0{key}\0{code_fingerprint()}".encode()).hexdigest()[:32]
@@ -138,7 +142,14 @@ class ProgramCache:
         return Program(exported, meta["output"])
 
     def store(self, name: str, key: str, program: Program) -> None:
-        """Write atomically (the program first, its description last: a reader sees both or neither)."""
+        """Write atomically (the program first, its description last: a reader sees both or neither). A cache that
+        cannot be written (read-only, full) costs only the next process's tracing: it is logged, not raised."""
+        try:
+            self._store(name, key, program)
+        except OSError as err:
+            logging.getLogger(__name__).warning("evoctl: could not store the %s program (%s)", name, err)
+
+    def _store(self, name: str, key: str, program: Program) -> None:
         blob_path, meta_path = self._paths(name, key)
         self.dir.mkdir(parents=True, exist_ok=True)
         meta = {"format": FORMAT, "unit": name, "num_args": len(program.exported.in_avals), "output": program.output,
