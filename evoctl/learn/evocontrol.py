@@ -129,11 +129,14 @@ class EvoControl:
         return BackgroundCompiled(jax.jit(fn), name, self._program_key, self._state_treedef)
 
     def _program_key(self) -> str:
-        # Everything traced into the units; service, checkpoint and eval settings are not (a run resumed with other
-        # workers or checkpoint settings finds its programs).
+        # Everything traced into the units: the config (its service, checkpoint and eval settings are not traced, so
+        # a run resumed with other workers or checkpoint settings finds its programs), from which `build_bilevel`
+        # makes the controller, and the controller's knobs outside the config (its class and unroll, for profiling).
         data = self.cfg.model_dump(mode="json")
         for untraced in ("service", "checkpoint", "eval"):
             data.pop(untraced)
+        bl = self.bilevel
+        data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
         return json.dumps(data, sort_keys=True)
 
     @cached_property
