@@ -37,3 +37,30 @@ def test_a_failed_background_compile_raises_at_the_call():
     fn.compile_in_background(lambda: (jax.ShapeDtypeStruct((2,), jnp.float32),))
     with pytest.raises(ValueError, match="cannot trace this"):
         fn(np.zeros(2, np.float32))
+
+
+def test_lowering_runs_one_at_a_time_in_the_order_asked():
+    import threading
+    import time
+
+    from evoctl.learn.aot import _Serial
+
+    serial, order, active, overlaps = _Serial(), [], [0], []
+    lock = threading.Lock()
+
+    def task(i):
+        def run():
+            with lock:
+                active[0] += 1
+                overlaps.append(active[0])
+            time.sleep(0.02)
+            order.append(i)
+            with lock:
+                active[0] -= 1
+            return i
+
+        return run
+
+    futures = [serial.submit(task(i)) for i in range(5)]
+    assert [f.result(timeout=10) for f in futures] == list(range(5))
+    assert order == list(range(5)) and max(overlaps) == 1

@@ -8,6 +8,7 @@ skipped too.
 
 from __future__ import annotations
 
+import queue
 import threading
 from concurrent.futures import Future
 from typing import Callable
@@ -29,6 +30,37 @@ def in_background(fn: Callable) -> Future:
 
     threading.Thread(target=work, name="evoctl-compile", daemon=True).start()
     return future
+
+
+class _Serial:
+    """Functions run one at a time, in the order submitted, by one daemon thread. Tracing and lowering are Python and
+    hold the GIL: run side by side they only slow each other down, so they queue here, the unit needed first at the
+    head, and each unit's XLA compile (which releases the GIL) starts as soon as its lowering is done."""
+
+    def __init__(self):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def submit(self, fn: Callable) -> Future:
+        future: Future = Future()
+        self._queue.put((fn, future))
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="evoctl-lower", daemon=True)
+                self._thread.start()
+        return future
+
+    def _run(self):
+        while True:
+            fn, future = self._queue.get()
+            try:
+                future.set_result(fn())
+            except BaseException as err:  # noqa: BLE001 - handed to whoever waits for the result
+                future.set_exception(err)
+
+
+LOWERING = _Serial()
 
 
 class Once:
@@ -80,17 +112,21 @@ class BackgroundCompiled:
 
     def compile_in_background(self, abstract_args: Callable[[], tuple]) -> Future:
         """Start compiling for the signature `abstract_args()` gives (arrays or jax.ShapeDtypeStruct trees; it is
-        called in the background thread, so it may wait for other background work, and it is not called at all when
-        the program comes from the cache). Idempotent."""
+        called in the background, so it may wait for other background work, and it is not called at all when the
+        program comes from the cache). Lowering waits its turn in `LOWERING`; XLA's compile runs in a thread of its
+        own. Idempotent."""
         with self._lock:
             if self._compiled is None:
-                self._compiled = in_background(lambda: self._compile(abstract_args))
+                lowered = LOWERING.submit(lambda: self._lower(abstract_args))
+                self._compiled = in_background(lambda: self._finish(lowered.result()))
             return self._compiled
 
-    def _compile(self, abstract_args: Callable[[], tuple]):
+    def _lower(self, abstract_args: Callable[[], tuple]):
+        """The program (stored, or exported now and stored), or without a program cache jax's Lowered. Python,
+        holding the GIL."""
         programs = ProgramCache.default() if self.name is not None else None
         if programs is None:
-            return self.jitted.lower(*abstract_args()).compile()
+            return self.jitted.lower(*abstract_args())
         key = self.key() if self.key is not None else ""
         program = programs.load(self.name, key)
         if program is None:
@@ -98,9 +134,15 @@ class BackgroundCompiled:
             try:
                 program = export_flat(self.jitted, args, self.state_treedef)
             except NotExportable:
-                return self.jitted.lower(*args).compile()
+                return self.jitted.lower(*args)
             programs.store(self.name, key, program)
-        return _FlatExecutable(program, self.state_treedef)
+        return program
+
+    def _finish(self, lowered):
+        """XLA's compile (mostly outside the GIL)."""
+        if isinstance(lowered, Program):
+            return _FlatExecutable(lowered, self.state_treedef)
+        return lowered.compile()
 
     def __call__(self, *args):
         if self._compiled is None and self.name is not None and ProgramCache.default() is not None:
@@ -108,7 +150,7 @@ class BackgroundCompiled:
                 if self._compiled is None:
                     self._compiled = Future()
                     try:
-                        self._compiled.set_result(self._compile(lambda: args))
+                        self._compiled.set_result(self._finish(self._lower(lambda: args)))
                     except BaseException as err:  # noqa: BLE001 - raised below, and at every later call
                         self._compiled.set_exception(err)
         if self._compiled is not None:

@@ -37,7 +37,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo
-from evoctl.learn.aot import BackgroundCompiled, Once, in_background
+from evoctl.learn.aot import LOWERING, BackgroundCompiled, Once
 
 PPO_PHASE, ES_PHASE, DONE = 0, 1, 2
 PHASE_NAMES = {PPO_PHASE: "ppo", ES_PHASE: "es", DONE: "done"}
@@ -157,14 +157,13 @@ class EvoControl:
         state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
         del units  # built here, in this thread: cached_property is not thread-safe
         started = self._background_compiles
+        # In the order the loop needs them: lowering is serial (aot.LOWERING), XLA's compiles overlap.
         if init:
             started.append(self._init_jit.compile_in_background(lambda: ()))
-            started.append(in_background(state))  # the initial state's structure, while its program loads
+            started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
         if ppo and self.updates_per_section > 0:
             started.append(self._ppo_update.compile_in_background(lambda: (state(),)))
         if self.is_evocontrol and self.generations > 0:
-            fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
-            started.append(self._tell.compile_in_background(lambda: (state(), fitness)))
             if evaluate:
                 def chunk_args():
                     x = jax.eval_shape(self._es_arrays, state())
@@ -172,6 +171,8 @@ class EvoControl:
                     return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
 
                 started.append(self._evaluate_chunk.compile_in_background(chunk_args))
+            fitness = jax.ShapeDtypeStruct((self.cfg.es.pop_size,), jnp.float32)
+            started.append(self._tell.compile_in_background(lambda: (state(), fitness)))
 
     def wait_for_compiles(self) -> None:
         """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
