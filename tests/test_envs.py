@@ -53,43 +53,77 @@ def test_mjx_agrees_with_native_mujoco(reacher):
     assert err < 1e-4, f"max |q_mjx - q_native| = {err:.2e}"
 
 
+def _bang_bang_rollouts(env, keys):
+    """400 steps of torques switching every 16 steps between +-1 and +-0.3: they slam the arm into both limits.
+    Returns (initial qpos, qvel, torques), (qpos, qvel) per step, as numpy."""
+
+    def one(key):
+        k_reset, k_act = jax.random.split(key)
+        torques = jax.random.choice(k_act, jnp.asarray([-1.0, -0.3, 0.3, 1.0]), (25,))
+
+        def step(s, i):
+            s = env.step(s, torques[i // 16][None])
+            return s, (s.pipeline_state.qpos, s.pipeline_state.qvel)
+
+        s0 = env.reset(k_reset)
+        return (s0.pipeline_state.qpos, s0.pipeline_state.qvel, torques), jax.lax.scan(step, s0, jnp.arange(400))[1]
+
+    return jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(keys))
+
+
+def _reacher_with_options(monkeypatch, **options):
+    import evoctl.envs.base as base
+    from evoctl.envs import Reacher1D
+
+    load = base.load_model
+
+    def patched(asset, brax_custom=True):
+        model = load(asset, brax_custom)
+        for name, value in options.items():
+            setattr(model.opt, name, value)
+        return model
+
+    with monkeypatch.context() as m:
+        m.setattr(base, "load_model", patched)
+        return Reacher1D()
+
+
 def test_reacher_solver_caps_change_no_bit(reacher, monkeypatch):
     """reacher1d.xml caps MJX's solver at 1 iteration (a batched while loop makes the GPU wait for the host every
     iteration) and its line search at 4 (a fixed-length scan under vmap). Bang-bang torques that slam the arm into
     both joint limits give bitwise the same trajectories as MuJoCo's defaults of 100 and 50."""
-    import evoctl.envs.base as base
-    from evoctl.envs import Reacher1D
-
     assert (reacher.mj_model.opt.iterations, reacher.mj_model.opt.ls_iterations) == (1, 4)
-    load = base.load_model
-
-    def defaults(asset, brax_custom=True):
-        model = load(asset, brax_custom)
-        model.opt.iterations, model.opt.ls_iterations = 100, 50
-        return model
-
-    monkeypatch.setattr(base, "load_model", defaults)
-    uncapped = Reacher1D()
+    uncapped = _reacher_with_options(monkeypatch, iterations=100, ls_iterations=50)
     assert (uncapped.mj_model.opt.iterations, uncapped.mj_model.opt.ls_iterations) == (100, 50)
-
-    def rollouts(env, keys):
-        def one(key):
-            k_reset, k_act = jax.random.split(key)
-            torques = jax.random.choice(k_act, jnp.asarray([-1.0, -0.3, 0.3, 1.0]), (25,))
-
-            def step(s, i):
-                s = env.step(s, torques[i // 16][None])
-                return s, (s.pipeline_state.qpos, s.pipeline_state.qvel)
-
-            return jax.lax.scan(step, env.reset(k_reset), jnp.arange(400))[1]
-
-        return jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(keys))
-
     keys = jax.random.split(jax.random.PRNGKey(0), 32)
-    (q_cap, qd_cap), (q_default, qd_default) = rollouts(reacher, keys), rollouts(uncapped, keys)
+    (_, (q_cap, qd_cap)), (_, (q_default, qd_default)) = _bang_bang_rollouts(reacher, keys), _bang_bang_rollouts(uncapped, keys)
     at_limit = (q_default[..., 0] > 3.1) | (q_default[..., 0] < -3.1)
     assert at_limit.sum() > 100, "the torques should drive the arm into its joint limits"
     assert np.array_equal(q_cap, q_default) and np.array_equal(qd_cap, qd_default)
+
+
+def test_reacher_sparse_mass_matrix_is_as_close_to_mujoco_as_the_dense_one(reacher, monkeypatch):
+    """reacher1d.xml asks for the sparse mass matrix: MJX then factors it with array ops instead of a batched
+    Cholesky and two triangular solves per step (cuSOLVER on a GPU). It is a different rounding, not a different
+    model: against MuJoCo itself (float64, 100 iterations) it is as close as the dense matrix MJX would pick."""
+    assert reacher.mj_model.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    dense = _reacher_with_options(monkeypatch, jacobian=mujoco.mjtJacobian.mjJAC_AUTO)
+    keys = jax.random.split(jax.random.PRNGKey(0), 32)
+    ((q0, qd0, torques), (q_sparse, _)), (_, (q_dense, _)) = _bang_bang_rollouts(reacher, keys), _bang_bang_rollouts(dense, keys)
+    model = dense.mj_model
+    model.opt.iterations, model.opt.ls_iterations = 100, 50
+    data, native = mujoco.MjData(model), np.zeros(q_sparse.shape)
+    for i in range(len(keys)):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:], data.qvel[:] = q0[i], qd0[i]
+        for t in range(native.shape[1]):
+            data.ctrl[:] = torques[i][t // 16]
+            mujoco.mj_step(model, data)
+            native[i, t] = data.qpos
+    err_sparse, err_dense = np.abs(q_sparse - native), np.abs(q_dense - native)
+    assert err_sparse.max() < 1e-3 and err_sparse.mean() <= 1.05 * err_dense.mean()
+    assert err_sparse.max() <= 1.05 * err_dense.max()
+    assert 0 < np.abs(q_sparse - q_dense).max() < 1e-5
 
 
 def test_reacher_reset_ranges(reacher):
@@ -197,3 +231,37 @@ def test_safety_reacher_limit_impact_agrees_with_native_mujoco():
     q_native = native_joint_angle("safety_reacher.xml", state, ctrl)
     assert q_native.min() < -1.6, "the arm should reach the joint limit"
     assert np.max(np.abs(np.asarray(q_mjx) - q_native)) < 1e-3
+
+
+def test_environments_build_without_compiling_copies(reacher):
+    """brax's model loader copies every leaf with jnp.array, one compiled copy program per distinct shape;
+    evoctl's loader gives the same system (structure, values, dtypes, weak types) without compiling anything."""
+    import logging
+
+    from brax.io import mjcf
+
+    from evoctl.envs.base import brax_system, load_model
+
+    compiles = []
+
+    class Count(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Compiling"):
+                compiles.append(record.getMessage()[:40])
+
+    model = load_model(reacher.asset, brax_custom=False)
+    handler, logger = Count(), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            ours = brax_system(model)
+            assert compiles == [], compiles
+            theirs = mjcf.load_model(model)
+            assert compiles, "brax's own loader compiles copies (else this test checks nothing)"
+    finally:
+        logger.removeHandler(handler)
+    a, b = jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)
+    assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(theirs)
+    for x, y in zip(a, b):
+        assert (x.dtype, x.weak_type, x.shape) == (y.dtype, y.weak_type, y.shape)
+        assert np.array_equal(np.asarray(x), np.asarray(y))

@@ -77,6 +77,26 @@ def joint_spec(model: mujoco.MjModel) -> JointSpec:
     )
 
 
+class _JnpWithoutCopy:
+    """brax.io.mjcf's `jp` (jax.numpy) while it loads a model, with `array` that does not copy."""
+
+    array = staticmethod(jnp.asarray)
+
+
+def brax_system(model: mujoco.MjModel):
+    """brax's `mjcf.load_model`. It ends with `jax.tree.map(jnp.array, sys)`, and `jnp.array` of a leaf that is
+    already a jax.Array (all of MJX's model) compiles a copy program for each distinct shape and dtype: 46 compiles
+    in every process that builds an environment, 1.7 s of an H200 host's start (0.7 s on a 2-core CPU).
+    `jnp.asarray` gives the same arrays (values, dtypes, weak types) without copying; jp.array is mjcf's only use of
+    jax.numpy."""
+    real = mjcf.jp
+    mjcf.jp = _JnpWithoutCopy
+    try:
+        return mjcf.load_model(model)
+    finally:
+        mjcf.jp = real
+
+
 class ControlEnv(PipelineEnv):
     """Base class of evoctl's environments. Subclasses implement `reset` and `_reward_and_obs`."""
 
@@ -90,7 +110,7 @@ class ControlEnv(PipelineEnv):
         self.mj_model = model
         self.joints = joint_spec(model)
         self.episode_steps = episode_steps
-        super().__init__(sys=mjcf.load_model(model), backend="mjx", n_frames=1)
+        super().__init__(sys=brax_system(model), backend="mjx", n_frames=1)
 
     # --- the joint view controllers use -------------------------------------------------------------
     def joint_pos(self, state: State) -> jax.Array:

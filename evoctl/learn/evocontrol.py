@@ -157,7 +157,8 @@ class EvoControl:
         state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
         del units  # built here, in this thread: cached_property is not thread-safe
         started = self._background_compiles
-        # In the order the loop needs them: lowering is serial (aot.LOWERING), XLA's compiles overlap.
+        # In the order the loop needs them: lowering is serial (aot.LOWERING), XLA's compiles overlap. (The PPO update
+        # first, whose compile is a cold start's longest, was tried: on 2 CPU cores the first update came 8 s later.)
         if init:
             started.append(self._init_jit.compile_in_background(lambda: ()))
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)

@@ -7,14 +7,19 @@
      Added: iterations="1". With more than one, MJX runs the solver as a while loop whose batched condition makes the
      GPU wait for the host after every iteration; the model's dofs are decoupled (diagonal mass matrix, one limit per
      dof), so the first Newton step with its exact line search is already the minimum, and trajectories with 1 are
-     bitwise those with MuJoCo's default of 100 (tested too). -->
+     bitwise those with MuJoCo's default of 100 (tested too).
+     Added: jacobian="sparse". At this size MJX would pick the dense mass matrix and factor it with a batched
+     Cholesky and two triangular solves every step (cuSOLVER on a GPU: 22 % of an ES generation's GPU time on an
+     H200); sparse, it uses plain array ops (MuJoCo itself always factors it sparse). A different rounding, not a
+     different model: against MuJoCo's own float64 trajectories both deviate by at most 1.3e-4 rad over 32 bang-bang
+     episodes, and from each other by 4e-6 (tested). On an H200 a generation took 0.352 s instead of 0.417 s. -->
 <mujoco model="reacher_1d">
   <compiler angle="radian" inertiafromgeom="true"/>
   <default>
     <joint armature="1" damping="1.0" limited="true"/>
     <geom conaffinity="0" contype="0" friction="1 0.1 0.1" rgba="0.4 0.33 0.26 1.0"/>
   </default>
-  <option gravity="0 0 0" timestep="0.002" iterations="1" ls_iterations="4"/>
+  <option gravity="0 0 0" timestep="0.002" iterations="1" ls_iterations="4" jacobian="sparse"/>
   <custom>
     <!-- brax custom params -->
     <numeric data="0 0.1 -0.1" name="init_qpos"/>
