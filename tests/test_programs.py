@@ -149,3 +149,11 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
     assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
     assert same_bits(first, second)
     assert np.unique(np.asarray(first[2])).size > 1, "members differ at alpha = 0.5: a real generation was compared"
+
+
+def test_a_unit_called_inside_a_trace_is_traced_into_it(cache):
+    traces = []
+    unit = make_unit(traces)
+    shapes = jax.eval_shape(lambda s: unit(s, 2.0), STATE)
+    assert shapes[0].x.shape == (5,) and unit._compiled is None, "no program was made from tracers"
+    assert same_bits(unit(STATE, 2.0), jax.jit(make_unit([]).jitted.__wrapped__)(STATE, 2.0))

@@ -145,6 +145,8 @@ class BackgroundCompiled:
         return lowered.compile()
 
     def __call__(self, *args):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args)):
+            return self.jitted(*args)  # called inside a trace (eval_shape, another jit): that trace's program
         if self._compiled is None and self.name is not None and ProgramCache.default() is not None:
             with self._lock:  # the first call compiles its own signature through the program cache
                 if self._compiled is None:
