@@ -19,6 +19,7 @@ import os
 import platform
 import re
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -78,8 +79,10 @@ def main(argv=None) -> int:
     # neighbours, not Ray, so the workers here run at the driver's priority.
     os.environ.setdefault("RAY_worker_niceness", "0")
     sizes = sorted(set(args.workers))
-    # The driver compiles first, so the workers load its stored program and compiled executable instead of all
-    # tracing and compiling the same chunk at once (with 15 workers on 16 cores that alone took minutes).
+    # The driver compiles first, so the workers load its stored program and compiled executable (through a cache
+    # directory they inherit) instead of all tracing and compiling the same chunk at once.
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="evoctl-ray-overhead-"))
     t = time.perf_counter()
     ec.evaluate_slice(inputs, 0, pop)
     print(f"in-process compile and first generation: {time.perf_counter() - t:.1f} s", flush=True)
