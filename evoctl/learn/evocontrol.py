@@ -153,9 +153,10 @@ class EvoControl:
         uses: the initial state (`init`: not for a resumed run), the PPO update (`ppo`: not when a Ray learner runs
         it), the ES evaluation of a chunk (`evaluate`: not when Ray workers do) and PGPE's tell. The training loop then
         finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
-        units = self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg
-        state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
+        units = (self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg,
+                 self.state_shapes)
         del units  # built here, in this thread: cached_property is not thread-safe
+        state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
         started = self._background_compiles
         # In the order the loop needs them: lowering is serial (aot.LOWERING), XLA's compiles overlap. (The PPO update
         # first, whose compile is a cold start's longest, was tried: on 2 CPU cores the first update came 8 s later.)

@@ -142,8 +142,9 @@ class ProgramCache:
         return Program(exported, meta["output"])
 
     def store(self, name: str, key: str, program: Program) -> None:
-        """Write atomically (the program first, its description last: a reader sees both or neither). A cache that
-        cannot be written (read-only, full) costs only the next process's tracing: it is logged, not raised."""
+        """Write atomically, the program first and its description last: a reader that finds the description finds the
+        program (one missing or damaged is exported again). A cache that cannot be written (read-only, full) costs
+        only the next process's tracing: it is logged, not raised."""
         try:
             self._store(name, key, program)
         except OSError as err:

@@ -121,7 +121,7 @@ class ESWorker:
         # Compile now with inputs of the right shapes (the values do not matter): a worker that answers `info` is
         # ready to evaluate at full speed.
         zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.ec.state_shapes())
-        self.ec.evaluate_slice(self.ec.es_inputs(zeros), 0, min(self.ec.cfg.es.chunk, self.ec.cfg.es.pop_size))
+        self.ec.evaluate_slice(self.ec.es_inputs(zeros), 0, self.ec.chunk_size)
 
     def info(self) -> dict:
         return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
