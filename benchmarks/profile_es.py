@@ -21,6 +21,9 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
                    this batch)
   ppo              not a generation: one PPO update at the config's sizes (EvoControl._ppo_update), for comparing
                    XLA flags on both units in one process (its seconds are per update)
+  loop             not a variant: one section (its PPO updates, then its generations) run by the training loop
+                   (`Run.train`, in a temporary run directory), each unit's wall time taken from the loop's progress,
+                   beside the loop's pieces timed alone with a barrier after each: what the loop adds per unit
   precision_*      (--precision) `es` under jax.default_matmul_precision
 Writes OUT/profile_es-<device>[-TAG].json after every variant (a machine taken back mid-run keeps what was done).
 XLA flags (e.g. XLA_FLAGS=--xla_gpu_enable_command_buffer=...) are recorded in the JSON; use --tag to keep runs apart.
@@ -123,7 +126,70 @@ def summarise_trace(trace_dir: Path, top: int = 25) -> dict:
 
 
 ALL_VARIANTS = ("es", "held_state", "solver_loop", "sparse_jacobian", "cg_solver", "unroll_2", "unroll_4", "pre_unravelled", "shared_weights", "no_network",
-                "physics_only", "ppo")
+                "physics_only", "ppo", "loop")
+
+
+class _SectionDone(Exception):
+    pass
+
+
+def median(xs):
+    return float(np.median(xs)) if xs else None
+
+
+def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
+    """Section 1 through `Run.train` (every unit as a user's run does it: checkpoints, metrics, progress), then the
+    same generation's pieces alone. `state` is section 1's start (PPO phase)."""
+    from evoctl.io.metrics import MetricsLogger
+    from evoctl.training import Run, _scalars
+
+    units: dict[str, list] = {"ppo": [], "es": []}
+    with tempfile.TemporaryDirectory() as d:
+        run = Run.create(Path(d) / "run", ec.cfg)
+        last = [time.perf_counter()]
+
+        def progress(info):
+            now = time.perf_counter()
+            units.setdefault(info["kind"], []).append(now - last[0])
+            last[0] = now
+            if info["kind"] == "section":
+                raise _SectionDone
+
+        try:
+            run.train(state, progress=progress)
+        except _SectionDone:
+            pass
+        es_state = ec._to_es_jit(jax.block_until_ready(state))
+        pieces: dict[str, list] = defaultdict(list)
+        metrics = MetricsLogger(Path(d) / "metrics-alone")
+
+        def clock(name, fn, *a):
+            t = time.perf_counter()
+            out = jax.block_until_ready(fn(*a))
+            pieces[name].append(time.perf_counter() - t)
+            return out
+
+        for i in range(repeats + 1):  # the first round warms the pieces' own small compiles
+            inputs = clock("es_inputs", ec.es_inputs, es_state)
+            fitness = clock("evaluate", ec._evaluate_all, inputs)
+            after, m = clock("tell", ec._tell, es_state, jnp.asarray(fitness, jnp.float32))
+            values = clock("progress_and_scalars", lambda: (ec.progress(after), _scalars(m)))[1]
+            snapshot = clock("checkpoint_snapshot", run._snapshot, after, 0.0)
+            clock("checkpoint_write", run._write, *snapshot)
+            clock("metrics_log_and_flush", lambda: (metrics.log("es", i, values), metrics.flush()))
+            clock("ppo_update", lambda: ec._ppo_update(state)[0])
+            if i == 0:
+                pieces.clear()
+        metrics.close()
+    alone = {k: median(v) for k, v in pieces.items()}
+    es_alone = sum(alone[k] for k in ("es_inputs", "evaluate", "tell", "progress_and_scalars", "checkpoint_snapshot",
+                                      "metrics_log_and_flush"))
+    return {"in_loop": {"ppo_median_s": median(units["ppo"][1:]), "ppo_count": len(units["ppo"]),
+                        "es_median_s": median(units["es"][1:]), "es_count": len(units["es"]),
+                        "ppo_times_s": units["ppo"], "es_times_s": units["es"]},
+            "alone_median_s": alone,
+            # What the loop does per generation in its own thread (the checkpoint's write is the writer thread's).
+            "es_pieces_sum_s": es_alone}
 
 
 def main(argv=None) -> int:
@@ -174,6 +240,12 @@ def main(argv=None) -> int:
     es = builders["es"]()
     reference = np.asarray(es(*args5))
     for name in wanted:
+        if name == "loop":
+            result["loop"] = r = loop_breakdown(ec, ppo_state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
+            print(f"  loop: in the loop PPO {r['in_loop']['ppo_median_s']:.4f} s, ES {r['in_loop']['es_median_s']:.4f} s; "
+                  f"pieces alone (median s): " + ", ".join(f"{k} {v:.4f}" for k, v in r["alone_median_s"].items()))
+            write_result(args.out, stem, result)
+            continue
         if name == "physics_only":  # throughput.py's ceiling, at this generation's batch
             states = reset_states(ec, e.pop_size * e.rollouts)
             first, best = timed(physics_loop(ec, with_nn=False, steps=bl.episode_steps), states, x["center"])

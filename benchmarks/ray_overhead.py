@@ -59,6 +59,55 @@ def timed(fn, inputs):
     return time.perf_counter() - t, out
 
 
+def label(n: int) -> str:
+    return f"ray, {n} worker{'s' * (n > 1)}"
+
+
+def summarise(times, pools, sizes, cfg, args, same, moved) -> dict:
+    """The JSON result of the rounds timed so far (`moved`: the largest pool's byte counts, once known)."""
+    pop = cfg.es.pop_size
+    base = statistics.median(times["in-process"])
+    rows = {name: {"median_s": statistics.median(t), "min_s": min(t), "times_s": t,
+                   "vs_in_process": statistics.median(t) / base} for name, t in times.items()}
+    one = rows[label(1)]["median_s"] if 1 in pools else None
+    for n in sizes:
+        row = rows[label(n)]
+        row["workers"] = n
+        if one is not None:
+            row["scaling_efficiency"] = one / (n * row["median_s"])
+    result = {
+        "device": device_name(),
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "jax": jax.__version__,
+        "ray": ray.__version__,
+        "config": os.path.relpath(args.config, ROOT),
+        "overrides": DEFAULTS + args.overrides,
+        "pop_size": pop,
+        "chunk": cfg.es.chunk,
+        "rollouts": cfg.es.rollouts,
+        "episode_steps": cfg.control.episode_steps,
+        "env_steps_per_generation": pop * cfg.es.rollouts * cfg.control.episode_steps,
+        "repeats": args.repeats,
+        "bitwise_equal": same,
+        "jax_platform": jax.default_backend(),
+        "workers": sizes,
+        **({f"bytes_to_workers_{sizes[-1]}": moved["bytes_to_workers"],
+            f"bytes_from_workers_{sizes[-1]}": moved["bytes_from_workers"]} if moved else {}),
+        "results": rows,
+    }
+    return result
+
+
+def write(result: dict, out_dir: str, sizes: list[int]) -> Path:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"ray_overhead-{result['device']}{'-' + '-'.join(map(str, sizes)) + 'w' if sizes != [1, 2] else ''}.json"
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "tiny.yaml"))
@@ -89,7 +138,6 @@ def main(argv=None) -> int:
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
     pools = {n: ESWorkerPool(cfg, workers=n) for n in sizes}
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
-    label = lambda n: f"ray, {n} worker{'s' * (n > 1)}"
     runners.update({label(n): p.evaluate for n, p in pools.items()})
     started = time.perf_counter()
     try:
@@ -108,56 +156,25 @@ def main(argv=None) -> int:
                 times[name].append(dt)
                 same &= bool(np.array_equal(out, reference))
             print(f"round {r + 1}/{args.repeats}: " + ", ".join(f"{n} {t[-1]:.3f} s" for n, t in times.items()), flush=True)
+            # Written after every round: a run cut short keeps the rounds it finished.
+            write(summarise(times, pools, sizes, cfg, args, same, None), args.out, sizes)
         moved = pools[sizes[-1]].metrics()
     finally:
         for p in pools.values():
             p.close()
         ray.shutdown()
 
-    base = statistics.median(times["in-process"])
-    rows = {name: {"median_s": statistics.median(t), "min_s": min(t), "times_s": t,
-                   "vs_in_process": statistics.median(t) / base} for name, t in times.items()}
-    one = rows[label(1)]["median_s"] if 1 in pools else None
-    for n in sizes:
-        row = rows[label(n)]
-        row["workers"] = n
-        if one is not None:
-            row["scaling_efficiency"] = one / (n * row["median_s"])
-    result = {
-        "device": device_name(),
-        "cpu_model": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "load_average": os.getloadavg(),
-        "jax": jax.__version__,
-        "ray": ray.__version__,
-        "config": os.path.relpath(args.config, ROOT),
-        "overrides": DEFAULTS + args.overrides,
-        "pop_size": pop,
-        "chunk": cfg.es.chunk,
-        "rollouts": cfg.es.rollouts,
-        "episode_steps": cfg.control.episode_steps,
-        "env_steps_per_generation": pop * cfg.es.rollouts * cfg.control.episode_steps,
-        "repeats": args.repeats,
-        "bitwise_equal": same,
-        "jax_platform": jax.default_backend(),
-        "workers": sizes,
-        f"bytes_to_workers_{sizes[-1]}": moved["bytes_to_workers"],
-        f"bytes_from_workers_{sizes[-1]}": moved["bytes_from_workers"],
-        "results": rows,
-    }
+    result = summarise(times, pools, sizes, cfg, args, same, moved)
+    path = write(result, args.out, sizes)
 
     print(f"one ES generation: pop {pop} x {cfg.es.rollouts} rollouts x {cfg.control.episode_steps} steps, "
           f"chunk {cfg.es.chunk}, {result['device']}, {os.cpu_count()} CPUs, load {result['load_average'][0]:.1f}")
     print(f"{'':<18}{'median s':>10}{'min s':>10}{'vs in-process':>15}{'scaling eff.':>14}")
-    for name, r in rows.items():
+    for name, r in result["results"].items():
         eff = f"{r['scaling_efficiency']:>13.2f}" if "scaling_efficiency" in r else ""
         print(f"{name:<18}{r['median_s']:>10.3f}{r['min_s']:>10.3f}{r['vs_in_process']:>14.2f}x{eff}")
     print(f"fitness bitwise equal: {same}; {sizes[-1]} workers moved {moved['bytes_to_workers']} B out, "
           f"{moved['bytes_from_workers']} B back per generation")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"ray_overhead-{result['device']}{'-' + '-'.join(map(str, sizes)) + 'w' if sizes != [1, 2] else ''}.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {path}")
     return 0 if same else 1
 

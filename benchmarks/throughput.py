@@ -238,10 +238,14 @@ def main(argv=None) -> int:
     result = {"device": device_name(), "backend": jax.default_backend(), "preset": args.preset,
               "config": cfg.model_dump(mode="json"), "jax": jax.__version__}
     result["ceiling"] = ceiling(ec, preset["batches"])
+    write_result(args.out, "throughput", result)  # kept if the machine is taken back later
     result["bilevel"] = bilevel_rates(ec, episodes=preset["batches"][-1] if args.preset == "cpu" else 8192)
+    write_result(args.out, "throughput", result)
     result["ppo"] = ppo_rate(ec, state)
+    write_result(args.out, "throughput", result)
     es_state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
     result["es"] = es_generation(ec, es_state, preset["workers"], args.skip_ray)
+    write_result(args.out, "throughput", result)
     result["checkpoint"] = checkpoint_cost(ec, state)
 
     best_nn = max(r["steps_per_s"] for r in result["ceiling"] if r["beta_nn"])
