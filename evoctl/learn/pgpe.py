@@ -147,10 +147,11 @@ def shaped_fitness(fitness: jax.Array) -> jax.Array:
     return centered_rank_fitness_shaping_fn(None, loss, None, None)
 
 
-def _pgpe_update(state: PGPEState, population, shaped, cfg: PGPEConfig):
-    """evosax 0.3.2 ``PGPE._tell`` verbatim (on already-shaped fitness)."""
+def _pgpe_update(state: PGPEState, plus_half, shaped, cfg: PGPEConfig):
+    """evosax 0.3.2 ``PGPE._tell`` verbatim (on already-shaped fitness), given the population's first half (the
+    only part it reads)."""
     p = cfg.pop_size
-    z_scaled = population[: p // 2] - state.center
+    z_scaled = plus_half - state.center
     fitness_plus = shaped[: p // 2]
     fitness_minus = shaped[p // 2 :]
 
@@ -208,20 +209,21 @@ def tell(
     """
     fitness = jnp.asarray(fitness, dtype=jnp.float32)
     assert fitness.shape == (cfg.pop_size,), (fitness.shape, cfg.pop_size)
-    # Rebuild the population from keys: workers only send back fitness.
-    population = ask(state, gen_key, cfg.pop_size)
+    # Rebuild the population from keys (workers only send back fitness): only its first, "+z" half, which is all
+    # the update reads; the generation's best is regenerated alone. Same bits as slicing the whole population
+    # (a member is a pure function of its index), at half the noise.
+    half = ask_slice(state, gen_key, 0, cfg.pop_size // 2, cfg.pop_size)
 
     # Best of this generation / ever (non-finite can never be best).
     masked = jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf)
     gen_best = jnp.argmax(masked)
     gen_best_fitness = masked[gen_best]
     improved = gen_best_fitness > state.best_fitness
-    best_params = jnp.where(improved, population[gen_best], state.best_params)
+    best_member = member_params(state.center, state.std, gen_key, gen_best[None], cfg.pop_size)[0]
+    best_params = jnp.where(improved, best_member, state.best_params)
     best_fitness = jnp.where(improved, gen_best_fitness, state.best_fitness)
 
-    center, std, opt_state = _pgpe_update(
-        state, population, shaped_fitness(fitness), cfg
-    )
+    center, std, opt_state = _pgpe_update(state, half, shaped_fitness(fitness), cfg)
     new_state = state.replace(
         center=center,
         std=std,
