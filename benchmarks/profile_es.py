@@ -173,22 +173,21 @@ def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
             inputs = clock("es_inputs", ec.es_inputs, es_state)
             fitness = clock("evaluate", ec._evaluate_all, inputs)
             after, m = clock("tell", ec._tell, es_state, jnp.asarray(fitness, jnp.float32))
-            values = clock("progress_and_scalars", lambda: (ec.progress(after), _scalars(m)))[1]
-            snapshot = clock("checkpoint_snapshot", run._snapshot, after, 0.0)
-            clock("checkpoint_write", run._write, *snapshot)
+            values = clock("progress_and_scalars", lambda: (ec.progress(after), _scalars(jax.device_get(m))))[1]
+            clock("checkpoint_copy", jax.device_get, after)
+            clock("checkpoint_copy_and_write", run._write, after, 0.0)  # the writer thread's work
             clock("metrics_log_and_flush", lambda: (metrics.log("es", i, values), metrics.flush()))
             clock("ppo_update", lambda: ec._ppo_update(state)[0])
             if i == 0:
                 pieces.clear()
         metrics.close()
     alone = {k: median(v) for k, v in pieces.items()}
-    es_alone = sum(alone[k] for k in ("es_inputs", "evaluate", "tell", "progress_and_scalars", "checkpoint_snapshot",
-                                      "metrics_log_and_flush"))
+    es_alone = sum(alone[k] for k in ("es_inputs", "evaluate", "tell", "progress_and_scalars", "metrics_log_and_flush"))
     return {"in_loop": {"ppo_median_s": median(units["ppo"][1:]), "ppo_count": len(units["ppo"]),
                         "es_median_s": median(units["es"][1:]), "es_count": len(units["es"]),
                         "ppo_times_s": units["ppo"], "es_times_s": units["es"]},
             "alone_median_s": alone,
-            # What the loop does per generation in its own thread (the checkpoint's write is the writer thread's).
+            # What the loop does per generation in its own thread (the checkpoint's copy and write are the writer's).
             "es_pieces_sum_s": es_alone}
 
 

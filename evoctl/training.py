@@ -23,7 +23,7 @@ import yaml
 from evoctl.config import Config, from_dict
 from evoctl.io.checkpoint import CheckpointManager, read_metadata
 from evoctl.io.metrics import MetricsLogger
-from evoctl.learn.evocontrol import DONE, ES_PHASE, EvoControl, EvoState
+from evoctl.learn.evocontrol import DONE, ES_PHASE, PHASE_NAMES, EvoControl, EvoState
 
 FORMAT = "evoctl-run/1"
 
@@ -102,40 +102,40 @@ class Run:
     def save(self, state: EvoState, wall_time: float) -> Path:
         """Write a checkpoint of `state` now; returns its path."""
         self.wait_for_saves()
-        return self._write(*self._snapshot(state, wall_time))
+        return self._write(state, wall_time)
 
     def save_in_background(self, state: EvoState, wall_time: float) -> None:
-        """Checkpoint `state`: copied to the host now, serialised and written while training goes on. Writes stay in
-        order, at most one in flight; a failed write raises at the next save or at `wait_for_saves`. A run killed
-        mid-write loses only that checkpoint (files appear atomically) and resumes, exactly, from the one before."""
-        snapshot = self._snapshot(state, wall_time)
+        """Checkpoint `state` while training goes on: copied to the host, serialised and written in the writer
+        thread (the copy is 174 small transfers, about 20 ms on a GPU; the state's arrays are immutable and no unit
+        donates them, so the next unit can run meanwhile). Writes stay in order, at most one in flight; a failed
+        write raises at the next save or at `wait_for_saves`. A run killed mid-write loses only that checkpoint
+        (files appear atomically) and resumes, exactly, from the one before."""
         self.wait_for_saves()
         if self._writer is None:
             self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="evoctl-checkpoint")
-        self._pending = self._writer.submit(self._write, *snapshot)
+        self._pending = self._writer.submit(self._write, state, wall_time)
 
     def wait_for_saves(self) -> Path | None:
         """Block until the background checkpoint (if any) is on disk; returns its path."""
         pending, self._pending = self._pending, None
         return pending.result() if pending is not None else None
 
-    def _snapshot(self, state: EvoState, wall_time: float) -> tuple:
-        progress = self.ec.progress(state)
+    def _write(self, state: EvoState, wall_time: float) -> Path:
+        host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
+        progress = self.ec.progress(host)
         progress["wall_time"] = wall_time
         meta = {"format": FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
-        score = float(state.section_best_fitness) if int(state.phase) == ES_PHASE else None
-        return progress["units_done"], jax.device_get(state), meta, score
+        score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
+        return self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
 
-    def _write(self, units_done: int, host_state, meta: dict, score: float | None) -> Path:
-        return self.checkpoints.save(units_done, {"state": host_state}, meta, score=score)
-
-    def _should_checkpoint(self, state: EvoState, kind: str) -> bool:
-        if int(state.phase) == DONE or kind in ("section", "phase"):
+    def _should_checkpoint(self, info: dict, kind: str) -> bool:
+        """`info`: the state's `EvoControl.progress`, read once per unit."""
+        if info["phase"] == PHASE_NAMES[DONE] or kind in ("section", "phase"):
             return True
         if kind == "es":
             return self.cfg.checkpoint.every == "generation"
         if kind == "ppo":
-            return int(state.step) % self.cfg.checkpoint.ppo_every == 0
+            return info["step"] % self.cfg.checkpoint.ppo_every == 0
         return False
 
     # --- the loop -----------------------------------------------------------------------------------------------
@@ -163,25 +163,27 @@ class Run:
         if state is None:
             state = ec.init()
             self.save_in_background(state, 0.0)
-        done = ec.progress(state)["units_done"]
+        info = ec.progress(state)
+        done = info["units_done"]
         metrics = MetricsLogger(self.dir, truncate_after={"ppo": done, "es": done, "section": done})
         try:
-            while int(state.phase) != DONE:
+            while info["phase"] != PHASE_NAMES[DONE]:
                 state, kind, unit_metrics = ec.advance(state, evaluate, ppo_update)
                 info = ec.progress(state)
+                scalars = _scalars(jax.device_get(unit_metrics))  # one batch of transfers, not one per metric
                 if kind in ("ppo", "es", "section"):
-                    values = _scalars(unit_metrics)
+                    values = dict(scalars)
                     if values.get("episodes", 1.0) == 0.0:  # no episode ended in this rollout: no return to report
                         values.pop("returned_episode_return", None)
                     values.update(alpha=info["alpha"], env_steps=info["env_steps"], wall_time=wall(), section=info["section"])
                     if kind == "es" and extra_metrics is not None:
                         values.update(extra_metrics())
                     metrics.log(kind, info["units_done"], values)
-                if self._should_checkpoint(state, kind):
+                if self._should_checkpoint(info, kind):
                     self.save_in_background(state, wall())
                     metrics.flush()
                 if progress is not None:
-                    progress({**info, "kind": kind, "metrics": _scalars(unit_metrics), "wall_time": wall()})
+                    progress({**info, "kind": kind, "metrics": scalars, "wall_time": wall()})
         finally:
             try:
                 self.wait_for_saves()

@@ -197,6 +197,30 @@ def test_kill_during_a_checkpoint_write(tmp_path, uninterrupted, monkeypatch):
     assert_same_bits(reference, final)
 
 
+def test_the_loop_reads_the_device_in_batches(tmp_path, uninterrupted, monkeypatch):
+    """Each separate read of a device scalar is a round trip (about 1 ms on a GPU, and the loop's progress alone
+    was a dozen of them a unit): the training loop reads its counters, metrics and checkpoints through batched
+    `jax.device_get`, never an array converted to a Python number in the loop's thread."""
+    import threading
+
+    from jax._src.array import ArrayImpl
+
+    reads, loop_thread = [], threading.get_ident()
+    for name in ("__int__", "__float__", "__bool__", "__index__"):
+        def counting(self, *args, _real=getattr(ArrayImpl, name), _name=name):
+            if threading.get_ident() == loop_thread:
+                reads.append(_name)
+            return _real(self, *args)
+
+        monkeypatch.setattr(ArrayImpl, name, counting)
+    reference, cfg = uninterrupted
+    run = Run.create(tmp_path / "run", cfg)
+    final = run.train()
+    monkeypatch.undo()
+    assert reads == [], f"{len(reads)} scalar reads in the loop: {sorted(set(reads))}"
+    assert_same_bits(reference, final)
+
+
 def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted, monkeypatch):
     """The loop hands a checkpoint to the writer thread and runs the next unit: the writer here waits for that
     unit's progress report (it would time out if the loop waited for the write). Every unit ran the executable

@@ -212,14 +212,23 @@ class EvoControl:
     def beta(self, state: EvoState) -> BetaParams:
         return BetaParams(state.beta_flat, state.alpha)
 
+    @staticmethod
+    def counters(state: EvoState) -> tuple[int, int, int]:
+        """(section, phase, step) as Python ints, in one transfer from the device (each separate read of a device
+        scalar is a round trip: about 1 ms on a GPU)."""
+        section, phase, step = jax.device_get((state.section, state.phase, state.step))
+        return int(section), int(phase), int(step)
+
     def progress(self, state: EvoState) -> dict:
-        """Plain-Python progress (for checkpoints' metadata, logs and the progress bar)."""
-        section, phase, step = int(state.section), int(state.phase), int(state.step)
+        """Plain-Python progress (for checkpoints' metadata, logs and the progress bar); `state` on the device or
+        on the host."""
+        section, phase, step, alpha = jax.device_get((state.section, state.phase, state.step, state.alpha))
+        section, phase, step = int(section), int(phase), int(step)
         return {
             "section": section,
             "phase": PHASE_NAMES[phase],
             "step": step,
-            "alpha": float(state.alpha),
+            "alpha": float(alpha),
             "units_done": self.units_done(section, phase, step),
             "units_total": self.units_total,
             "env_steps": self.env_steps(section, phase, step),
@@ -257,7 +266,13 @@ class EvoControl:
         return ppo_units * per_update + es_units * per_generation
 
     def _evolves(self, section: int) -> bool:
-        return self.is_evocontrol and float(self.alpha_for_section(section)) < 1.0
+        return self.is_evocontrol and self._section_alphas[section] < 1.0
+
+    @cached_property
+    def _section_alphas(self) -> tuple[float, ...]:
+        """alpha of every section, on the host (progress reads them every unit)."""
+        alphas = np.broadcast_to(np.asarray(self.alpha_for_section(np.arange(self.sections))), (self.sections,))
+        return tuple(float(a) for a in alphas)
 
     # --- the compiled units -------------------------------------------------------------------------------------
     @cached_property
@@ -329,7 +344,7 @@ class EvoControl:
 
     def es_inputs(self, state: EvoState) -> dict:
         """Everything a worker needs to evaluate any slice of this generation (numpy: cheap to ship)."""
-        return jax.tree_util.tree_map(np.asarray, self._es_arrays(state))
+        return jax.device_get(self._es_arrays(state))
 
     def evaluate_slice(self, inputs: dict, start: int, count: int) -> np.ndarray:
         """Fitness of members [start, start + count). Members are evaluated in fixed-size chunks (the last one
@@ -344,7 +359,7 @@ class EvoControl:
             fit = self._evaluate_chunk(
                 inputs["center"], inputs["std"], inputs["gen_key"], idx, inputs["rho_params"], inputs["alpha"]
             )
-            out.append(np.asarray(fit)[:n])
+            out.append(np.asarray(jax.device_get(fit))[:n])
         return np.concatenate(out) if out else np.zeros((0,), np.float32)
 
     # --- stepping the machine -----------------------------------------------------------------------------------
@@ -360,21 +375,21 @@ class EvoControl:
         -> (state, metrics)` stands in for `_ppo_update` (the Ray learner runs that same function). Returns
         (state, kind, metrics) with kind "ppo", "es" or "section".
         """
-        phase = int(state.phase)
+        section, phase, step = self.counters(state)
         if phase == DONE:
             return state, "done", {}
         if phase == PPO_PHASE:
-            if int(state.step) < self.updates_per_section:
+            if step < self.updates_per_section:
                 state, metrics = (ppo_update or self._ppo_update)(state)
                 return state, "ppo", metrics
             return self._to_es_jit(state), "phase", {}
         # ES phase
-        if int(state.step) < self.generations and self._evolves(int(state.section)):
+        if step < self.generations and self._evolves(section):
             inputs = self.es_inputs(state)
             fitness = (evaluate or self._evaluate_all)(inputs)
             state, metrics = self._tell(state, jnp.asarray(fitness, jnp.float32))
             return state, "es", metrics
-        return self._end_section(state), "section", {"section_best_fitness": state.section_best_fitness}
+        return self._end_section(state, section), "section", {"section_best_fitness": state.section_best_fitness}
 
     @cached_property
     def _to_es_jit(self) -> Callable:
@@ -383,8 +398,7 @@ class EvoControl:
     def _evaluate_all(self, inputs: dict) -> np.ndarray:
         return self.evaluate_slice(inputs, 0, self.cfg.es.pop_size)
 
-    def _end_section(self, state: EvoState) -> EvoState:
-        section = int(state.section)
+    def _end_section(self, state: EvoState, section: int) -> EvoState:
         evolved = self._evolves(section) and self.generations > 0
         done = section + 1 >= self.sections
         return self._end_section_jit(state, evolved, done)
@@ -412,7 +426,7 @@ class EvoControl:
     def run(self, state: EvoState | None = None, evaluate=None, on_unit=None) -> EvoState:
         """The in-process executor: advance until done. `on_unit(state, kind, metrics)` sees every unit."""
         state = self.init() if state is None else state
-        while int(state.phase) != DONE:
+        while self.counters(state)[1] != DONE:
             state, kind, metrics = self.advance(state, evaluate)
             if on_unit is not None:
                 on_unit(state, kind, metrics)
