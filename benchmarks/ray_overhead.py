@@ -5,7 +5,8 @@ and the fitness must be bitwise the same in all. Scaling efficiency of n workers
 
     python benchmarks/ray_overhead.py [--repeats 7] [--workers 1 2 4 8] [--set es.pop_size=64 ...]
 
-On a GPU host, JAX_PLATFORMS=cpu measures CPU workers (the workers inherit the platform choice).
+On a GPU host, JAX_PLATFORMS=cpu measures CPU workers: the workers then reserve no GPU (else each would ask for
+its share of the host's GPU, and one GPU would hold one worker) and run JAX on the CPU.
 
 Prints a table and writes benchmarks/results/ray_overhead-<device>.json. The state is the initial one moved to
 section 1's ES phase (alpha = 1 - 1/K), so the fitness depends on every member's parameters.
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
     ec.evaluate_slice(inputs, 0, pop)
     print(f"in-process compile and first generation: {time.perf_counter() - t:.1f} s", flush=True)
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
-    pools = {n: ESWorkerPool(cfg, workers=n) for n in sizes}
+    cpu = jax.default_backend() == "cpu"
+    pools = {n: ESWorkerPool(cfg, workers=n, num_gpus=0.0 if cpu else None) for n in sizes}
     runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
     runners.update({label(n): p.evaluate for n, p in pools.items()})
     started = time.perf_counter()
