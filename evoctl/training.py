@@ -106,10 +106,10 @@ class Run:
 
     def save_in_background(self, state: EvoState, wall_time: float) -> None:
         """Checkpoint `state` while training goes on: copied to the host, serialised and written in the writer
-        thread (the copy is 174 small transfers, about 20 ms on a GPU; the state's arrays are immutable and no unit
-        donates them, so the next unit can run meanwhile). Writes stay in order, at most one in flight; a failed
-        write raises at the next save or at `wait_for_saves`. A run killed mid-write loses only that checkpoint
-        (files appear atomically) and resumes, exactly, from the one before."""
+        thread (the copy is one transfer per array, about 170 of them: 22 ms on an H100 at the paper's sizes; the
+        state's arrays are immutable and no unit donates them, so the next unit can run meanwhile). Writes stay in
+        order, at most one in flight; a failed write raises at the next save or at `wait_for_saves`. A run killed
+        mid-write loses only that checkpoint (files appear atomically) and resumes, exactly, from the one before."""
         self.wait_for_saves()
         if self._writer is None:
             self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="evoctl-checkpoint")
