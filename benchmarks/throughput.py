@@ -72,9 +72,10 @@ def timed(fn, *args, repeats: int = 3):
     return first, best
 
 
-def physics_loop(ec: EvoControl, with_nn: bool, steps: int):
+def physics_loop(ec: EvoControl, with_nn: bool, steps: int, per_member: bool = False):
     """jit(states, flat) -> states: raw env.step under vmap for `steps` steps, no controller logic (zero torque), or
-    with beta_NN (parameters `flat`) evaluated each step."""
+    with beta_NN (parameters `flat`) evaluated each step: one network for the whole batch, or with `per_member`
+    each member's own (`flat` (members, P), states (members, rollouts, ...)), as an ES generation has them."""
     env, beta = ec.bilevel.env, ec.bilevel.beta
 
     def run(states, flat):
@@ -90,7 +91,7 @@ def physics_loop(ec: EvoControl, with_nn: bool, steps: int):
 
         return jax.vmap(lambda s: jax.lax.scan(body, s, None, length=steps)[0])(states)
 
-    return jax.jit(run)
+    return jax.jit(jax.vmap(run) if per_member else run)
 
 
 def reset_states(ec: EvoControl, batch: int):
@@ -110,6 +111,21 @@ def ceiling(ec: EvoControl, batches: list[int], steps: int = 1000) -> list[dict]
             rows.append({"beta_nn": with_nn, "batch": b, "steps_per_s": b * steps / best, "compile_s": first - best})
             print(f"  ceiling{' +beta_NN' if with_nn else ''} batch {b}: {b * steps / best:,.0f} steps/s")
     return rows
+
+
+def per_member_ceiling(ec: EvoControl, steps: int = 1000) -> dict:
+    """The ceiling with beta_NN as an ES generation must run it: each of a chunk's members has its own weights,
+    shared only by its rollouts, so every step reads all of them (no implementation of ES can share weights).
+    At one evaluate call's shape: chunk members x rollouts episodes."""
+    e = ec.cfg.es
+    members, rollouts = ec.chunk_size, e.rollouts
+    states = jax.tree_util.tree_map(lambda x: x.reshape(members, rollouts, *x.shape[1:]),
+                                    reset_states(ec, members * rollouts))
+    flats = jax.vmap(ec.bilevel.beta.init_flat)(jax.random.split(jax.random.PRNGKey(0), members))
+    first, best = timed(physics_loop(ec, True, steps, per_member=True), states, flats)
+    rate = members * rollouts * steps / best
+    print(f"  ceiling +beta_NN, each of {members} members its own weights, x {rollouts} rollouts: {rate:,.0f} steps/s")
+    return {"members": members, "rollouts": rollouts, "steps_per_s": rate, "compile_s": first - best}
 
 
 def bilevel_rates(ec: EvoControl, episodes: int) -> list[dict]:
@@ -238,6 +254,7 @@ def main(argv=None) -> int:
     result = {"device": device_name(), "backend": jax.default_backend(), "preset": args.preset,
               "config": cfg.model_dump(mode="json"), "jax": jax.__version__}
     result["ceiling"] = ceiling(ec, preset["batches"])
+    result["ceiling_per_member"] = per_member_ceiling(ec)
     write_result(args.out, "throughput", result)  # kept if the machine is taken back later
     result["bilevel"] = bilevel_rates(ec, episodes=preset["batches"][-1] if args.preset == "cpu" else 8192)
     write_result(args.out, "throughput", result)
@@ -250,9 +267,17 @@ def main(argv=None) -> int:
 
     best_nn = max(r["steps_per_s"] for r in result["ceiling"] if r["beta_nn"])
     best_raw = max(r["steps_per_s"] for r in result["ceiling"] if not r["beta_nn"])
+    # The checkpoints' share of a section (its PPO updates and generations), at the config's checkpoint settings:
+    # every `ppo_every` updates, every generation (or none), and at the phase change and the section's end.
+    section_s = ec.updates_per_section * result["ppo"]["update_s"] + ec.generations * result["es"]["in_process_s"]
+    c = cfg.checkpoint
+    units = ec.updates_per_section // c.ppo_every + (ec.generations if c.every == "generation" else 0) + 2
     result["ratios"] = {
         "es_over_ceiling_with_beta_nn": result["es"]["steps_per_s"] / best_nn,
+        "es_over_ceiling_per_member_beta_nn": result["es"]["steps_per_s"] / result["ceiling_per_member"]["steps_per_s"],
         "es_over_raw_ceiling": result["es"]["steps_per_s"] / best_raw,
+        "checkpoint_on_path_over_section": units * result["checkpoint"]["on_path_s"] / section_s,
+        "checkpoint_write_over_section": units * result["checkpoint"]["write_s"] / section_s,
     }
     # The whole paper-budget run, estimated from the measured units (measured end to end by benchmarks/paper_run.py).
     n_ppo = ec.sections * ec.updates_per_section
@@ -260,7 +285,10 @@ def main(argv=None) -> int:
     result["estimated_run_s"] = n_ppo * result["ppo"]["update_s"] + n_es * result["es"]["in_process_s"]
     compile_s.update({"ppo_update": result["ppo"]["compile_s"], "es_chunk": result["es"]["compile_s"]})
     result["compile_s"] = compile_s
-    print(f"  ES / ceiling(beta_NN) = {result['ratios']['es_over_ceiling_with_beta_nn']:.2f}; "
+    r = result["ratios"]
+    print(f"  ES / ceiling(beta_NN, shared) = {r['es_over_ceiling_with_beta_nn']:.2f}, ES / ceiling(beta_NN, per member) "
+          f"= {r['es_over_ceiling_per_member_beta_nn']:.2f}; checkpoints {100 * r['checkpoint_on_path_over_section']:.2f} % "
+          f"of a section on the loop's path ({100 * r['checkpoint_write_over_section']:.2f} % to write); "
           f"estimated run ({n_ppo} PPO updates + {n_es} generations): {result['estimated_run_s']:.1f} s")
     write_result(args.out, "throughput", result)
     return 0
