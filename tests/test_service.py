@@ -30,15 +30,17 @@ from evoctl.learn.evocontrol import EvoControl
 from evoctl.service import driver
 from evoctl.service.driver import RayService
 from evoctl.service.launch import ServiceError, evaluator_for, parse_workers
-from evoctl.service.learner import RemoteLearner
+from evoctl.service.learner import RemoteLearner, learner_options
 from evoctl.service.workers import (
     WORKER_GPUS,
     ESWorkerPool,
     NoWorkersError,
     WorkerPlan,
     actor_env,
+    alive_nodes,
     plan_slices,
     plan_workers,
+    worker_options,
 )
 from evoctl.training import Run
 
@@ -187,6 +189,44 @@ def test_in_process_when_asked_or_without_an_es_phase(cfg):
 
 
 # --- runs on the fake cluster -----------------------------------------------------------------------------------
+@ray.remote(num_cpus=0)
+class GpuProbe:
+    """Stands in for an ES worker or the learner where only placement matters: which GPU Ray gave it."""
+
+    def gpu_ids(self) -> list[str]:
+        return [str(i) for i in ray.get_gpu_ids()]
+
+
+def test_on_a_gpu_host_one_worker_per_gpu_and_the_learner_beside_one(cluster):
+    """`service.workers: auto` on a host with 4 GPUs (Ray's fake GPU resource: nothing here touches a GPU): 4 ES
+    workers, each on a GPU of its own, and the PPO learner placed beside one of them, with the options the pool and
+    the learner really ask for; a fifth worker would have to share a GPU, so it is not placed."""
+    c, _ = cluster
+    gpu_node = c.add_node(num_cpus=5, num_gpus=4)
+    c.wait_for_nodes()
+    probes = []
+    try:
+        plan = plan_workers("auto", alive_nodes())
+        assert plan == WorkerPlan(4, 1.0, WORKER_GPUS)
+        env = actor_env(gpu=True)
+        probes = [GpuProbe.options(**worker_options(plan, env)).remote() for _ in range(plan.count)]
+        probes.append(GpuProbe.options(**learner_options(gpu=True)).remote())
+        *workers, learner_ids = ray.get([p.gpu_ids.remote() for p in probes], timeout=120)
+        assert sorted(i for ids in workers for i in ids) == ["0", "1", "2", "3"] and all(len(w) == 1 for w in workers)
+        assert len(learner_ids) == 1 and learner_ids[0] in {"0", "1", "2", "3"}
+        probes.append(GpuProbe.options(**worker_options(plan, env)).remote())
+        ready, _ = ray.wait([probes[-1].gpu_ids.remote()], timeout=5)
+        assert not ready
+    finally:
+        for p in probes:
+            ray.kill(p)
+        c.remove_node(gpu_node)
+        deadline = time.monotonic() + 60
+        while any(n.get("GPU") for n in alive_nodes()) and time.monotonic() < deadline:
+            time.sleep(0.5)
+    assert not any(n.get("GPU") for n in alive_nodes())  # the later tests see the CPU-only cluster again
+
+
 def test_one_two_three_workers_give_the_in_process_bits(cfg, reference, cluster, pool, learner, tmp_path):
     _, nodes = cluster
     service = RayService(pool, learner)

@@ -18,6 +18,12 @@ from evoctl.service.launch import ServiceError
 from evoctl.service.workers import WORKER_GPUS, actor_env
 
 
+def learner_options(gpu: bool) -> dict:
+    """The learner's Ray options: no CPU of its own and, on GPUs, what an ES worker leaves of one."""
+    return {"num_cpus": 0, "num_gpus": (1.0 - WORKER_GPUS) if gpu else 0,
+            "runtime_env": {"env_vars": actor_env(gpu, single_thread=False)}}  # it runs alone: let it use the cores
+
+
 @ray.remote(max_restarts=3, max_task_retries=3)  # an update is a pure function of its input: retrying is safe
 class PPOLearner:
     def __init__(self, cfg: dict):
@@ -36,11 +42,7 @@ class RemoteLearner:
 
     def __init__(self, cfg, gpu: bool):
         self.timeout_s = cfg.service.worker_timeout_s
-        self.actor = PPOLearner.options(
-            num_cpus=0,
-            num_gpus=(1.0 - WORKER_GPUS) if gpu else 0,
-            runtime_env={"env_vars": actor_env(gpu, single_thread=False)},  # it runs alone: let it use the cores
-        ).remote(cfg.model_dump(mode="json"))
+        self.actor = PPOLearner.options(**learner_options(gpu)).remote(cfg.model_dump(mode="json"))
 
     def update(self, state: EvoState):
         ref = self.actor.update.remote(jax.device_get(state))

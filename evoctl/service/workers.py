@@ -104,6 +104,12 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
     return env
 
 
+def worker_options(plan: WorkerPlan, env: dict[str, str]) -> dict:
+    """An ES worker's Ray options: its plan's share of a CPU and a GPU, spread over the nodes."""
+    return {"num_cpus": plan.num_cpus, "num_gpus": plan.num_gpus, "scheduling_strategy": "SPREAD",
+            "runtime_env": {"env_vars": env}}
+
+
 def alive_nodes() -> list[dict]:
     return [n["Resources"] for n in ray.nodes() if n["Alive"]]
 
@@ -182,12 +188,7 @@ class ESWorkerPool:
 
     def _grow(self) -> None:
         while len(self._workers) < self.target():
-            actor = ESWorker.options(
-                num_cpus=self.plan.num_cpus,
-                num_gpus=self.plan.num_gpus,
-                scheduling_strategy="SPREAD",
-                runtime_env={"env_vars": self.env},
-            ).remote(self.cfg)
+            actor = ESWorker.options(**worker_options(self.plan, self.env)).remote(self.cfg)
             self._workers.append(_Worker(actor, actor.info.remote()))
 
     def _ready(self) -> list[_Worker]:
