@@ -6,7 +6,9 @@ and the fitness must be bitwise the same in all. Scaling efficiency of n workers
     python benchmarks/ray_overhead.py [--repeats 7] [--workers 1 2 4 8] [--set es.pop_size=64 ...]
 
 On a GPU host, JAX_PLATFORMS=cpu measures CPU workers: the workers then reserve no GPU (else each would ask for
-its share of the host's GPU, and one GPU would hold one worker) and run JAX on the CPU.
+its share of the host's GPU, and one GPU would hold one worker) and run JAX on the CPU. GPU workers hold a GPU
+each, so where all the pools together would need more GPUs than the host has (1, 2 and 4 workers on 4 GPUs), each
+pool is started and timed alone, against in-process; `--one-at-a-time` asks for that anywhere.
 
 Prints a table and writes benchmarks/results/ray_overhead-<device>.json. The state is the initial one moved to
 section 1's ES phase (alpha = 1 - 1/K), so the fitness depends on every member's parameters.
@@ -64,14 +66,16 @@ def label(n: int) -> str:
     return f"ray, {n} worker{'s' * (n > 1)}"
 
 
-def summarise(times, pools, sizes, cfg, args, same, moved) -> dict:
+def summarise(times, sizes, cfg, args, same, moved) -> dict:
     """The JSON result of the rounds timed so far (`moved`: the largest pool's byte counts, once known)."""
     pop = cfg.es.pop_size
     base = statistics.median(times["in-process"])
     rows = {name: {"median_s": statistics.median(t), "min_s": min(t), "times_s": t,
-                   "vs_in_process": statistics.median(t) / base} for name, t in times.items()}
-    one = rows[label(1)]["median_s"] if 1 in pools else None
+                   "vs_in_process": statistics.median(t) / base} for name, t in times.items() if t}
+    one = rows[label(1)]["median_s"] if label(1) in rows else None
     for n in sizes:
+        if label(n) not in rows:  # not timed yet
+            continue
         row = rows[label(n)]
         row["workers"] = n
         if one is not None:
@@ -116,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument("--one-at-a-time", action="store_true",
+                    help="start and time each pool alone (the default where GPU workers would not all fit at once)")
     args = ap.parse_args(argv)
 
     cfg = load_config(args.config, DEFAULTS + args.overrides)
@@ -138,35 +144,46 @@ def main(argv=None) -> int:
     print(f"in-process compile and first generation: {time.perf_counter() - t:.1f} s", flush=True)
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
     cpu = jax.default_backend() == "cpu"
-    pools = {n: ESWorkerPool(cfg, workers=n, num_gpus=0.0 if cpu else None) for n in sizes}
-    runners = {"in-process": lambda x: ec.evaluate_slice(x, 0, pop)}
-    runners.update({label(n): p.evaluate for n, p in pools.items()})
-    started = time.perf_counter()
+    # GPU workers hold a GPU each (no two fit on one): where the pools together need more GPUs than the cluster has,
+    # the pools are timed one after another, each against in-process, instead of all at once.
+    gpus = int(ray.cluster_resources().get("GPU", 0))
+    alone = args.one_at_a_time or (not cpu and sum(sizes) > gpus)
+    groups = [[n] for n in sizes] if alone else [sizes]
+    in_process = lambda x: ec.evaluate_slice(x, 0, pop)
+    times: dict[str, list[float]] = {"in-process": []}
+    same, moved, reference = True, None, None
     try:
-        for p in pools.values():
-            assert p.wait_ready(timeout_s=900) == p.target(), "workers did not start"
-        print(f"{sum(sizes)} workers ready after {time.perf_counter() - started:.1f} s", flush=True)
-        reference = None
-        for fn in runners.values():  # warm-up: compile in-process, first transfers
-            _, out = timed(fn, inputs)
-            reference = out if reference is None else reference
-        times = {name: [] for name in runners}
-        same = True
-        for r in range(args.repeats):  # interleaved, so a busy machine slows all of them alike
-            for name, fn in runners.items():
-                dt, out = timed(fn, inputs)
-                times[name].append(dt)
-                same &= bool(np.array_equal(out, reference))
-            print(f"round {r + 1}/{args.repeats}: " + ", ".join(f"{n} {t[-1]:.3f} s" for n, t in times.items()), flush=True)
-            # Written after every round: a run cut short keeps the rounds it finished.
-            write(summarise(times, pools, sizes, cfg, args, same, None), args.out, sizes)
-        moved = pools[sizes[-1]].metrics()
+        for group in groups:
+            pools = {n: ESWorkerPool(cfg, workers=n, num_gpus=0.0 if cpu else None) for n in group}
+            try:
+                started = time.perf_counter()
+                for p in pools.values():
+                    assert p.wait_ready(timeout_s=900) == p.target(), "workers did not start"
+                print(f"{sum(group)} workers ready after {time.perf_counter() - started:.1f} s", flush=True)
+                runners = {"in-process": in_process, **{label(n): p.evaluate for n, p in pools.items()}}
+                for fn in runners.values():  # warm-up: compile in-process, first transfers
+                    _, out = timed(fn, inputs)
+                    reference = out if reference is None else reference
+                for name in runners:
+                    times.setdefault(name, [])
+                for r in range(args.repeats):  # interleaved, so a busy machine slows all of them alike
+                    for name, fn in runners.items():
+                        dt, out = timed(fn, inputs)
+                        times[name].append(dt)
+                        same &= bool(np.array_equal(out, reference))
+                    print(f"round {r + 1}/{args.repeats}: " + ", ".join(f"{n} {times[n][-1]:.3f} s" for n in runners),
+                          flush=True)
+                    # Written after every round: a run cut short keeps the rounds it finished.
+                    write(summarise(times, sizes, cfg, args, same, None), args.out, sizes)
+                if sizes[-1] in pools:
+                    moved = pools[sizes[-1]].metrics()
+            finally:
+                for p in pools.values():
+                    p.close()
     finally:
-        for p in pools.values():
-            p.close()
         ray.shutdown()
 
-    result = summarise(times, pools, sizes, cfg, args, same, moved)
+    result = summarise(times, sizes, cfg, args, same, moved)
     path = write(result, args.out, sizes)
 
     print(f"one ES generation: pop {pop} x {cfg.es.rollouts} rollouts x {cfg.control.episode_steps} steps, "
