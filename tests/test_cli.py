@@ -241,8 +241,8 @@ def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted,
     monkeypatch.setattr(run, "_write", slow_write)
     final = run.train(progress=lambda info: next_unit_ran.set())
     assert len(overlapped) > 3 and all(overlapped), "each write overlapped the unit after it"
-    units = run.ec._init_jit, run.ec._ppo_update, run.ec._evaluate_chunk, run.ec._tell
-    assert [u.jitted._cache_size() for u in units] == [0, 0, 0, 0], "nothing went through jit"
+    units = run.ec._init_jit, run.ec._ppo_starts, run.ec._ppo_step, run.ec._evaluate_chunk, run.ec._tell
+    assert [u.jitted._cache_size() for u in units] == [0] * 5, "nothing went through jit"
     started = {id(f) for f in run.ec._background_compiles}
     assert all(id(u._compiled) in started for u in units), "the loop ran the background-compiled units"
     assert_same_bits(reference, final)

@@ -97,6 +97,33 @@ def setup():
     }
 
 
+def test_an_ended_episode_goes_on_from_a_fresh_one_drawn_with_the_envs_own_key(setup):
+    """The auto-reset, now that the starts are built apart (`episode_starts`): every step but the episode's last
+    continues its episode; the last one continues from `init` of the key that step splits off the env's key."""
+    env, bilevel, beta = setup["env"], setup["bilevel"], setup["beta"]
+    steps = -(-bilevel.episode_steps // bilevel.G)  # 63: the last one runs the 8 low-level steps that remain
+    state = env.reset(jax.random.PRNGKey(3))
+    starts = jax.jit(env.episode_starts, static_argnums=1)(state.key, steps)
+    step = jax.jit(env.step)
+    action, rewards = jnp.full((env.action_size,), 0.3), 0.0
+    for s in range(steps):
+        before = state
+        state = step(before, action, beta, jax.tree_util.tree_map(lambda x: x[s], starts))
+        rewards += float(state.reward)
+        if s < steps - 1:
+            assert not bool(state.truncated) and int(state.carry.t) == (s + 1) * bilevel.G
+    assert bool(state.truncated) and not np.array_equal(state.final_obs, state.obs)  # bootstraps from the end
+    fresh = jax.jit(bilevel.init)(jax.random.split(before.key)[1])
+    assert int(state.carry.t) == 0 and np.array_equal(state.obs, fresh.env_state.obs)
+    assert np.array_equal(state.carry.env_state.pipeline_state.qpos, fresh.env_state.pipeline_state.qpos)
+    assert np.array_equal(state.carry.env_state.pipeline_state.qvel, fresh.env_state.pipeline_state.qvel)
+    for a, b in zip(jax.tree_util.tree_leaves(state.carry), jax.tree_util.tree_leaves(fresh)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)  # derived fields: another program's last bits
+    assert float(state.episode_return) == 0.0
+    np.testing.assert_allclose(float(state.returned_episode_return), rewards, rtol=1e-5)
+    assert np.array_equal(state.key, jax.random.split(before.key)[0])
+
+
 def _run(setup, seed, num_updates):
     state = setup["init"](jax.random.PRNGKey(seed), setup["beta"])
     metrics = None

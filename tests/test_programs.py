@@ -145,7 +145,7 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
     second_ec = EvoControl(cfg, build_bilevel(cfg))
     second = run_units(second_ec)
     assert traced == [], "nothing of the units was traced in the warm process"
-    units = second_ec._init_jit, second_ec._ppo_update, second_ec._evaluate_chunk, second_ec._tell
+    units = second_ec._init_jit, second_ec._ppo_starts, second_ec._ppo_step, second_ec._evaluate_chunk, second_ec._tell
     assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
     assert same_bits(first, second)
     assert np.unique(np.asarray(first[2])).size > 1, "members differ at alpha = 0.5: a real generation was compared"

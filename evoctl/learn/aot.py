@@ -165,3 +165,21 @@ class BackgroundCompiled:
 
     def __getattr__(self, name):  # lower, trace, __wrapped__, ...: the jitted function's
         return getattr(self.jitted, name)
+
+
+class Composed:
+    """`second(*args, first(*args))` as one unit of work, made of two compiled units that compile side by side and
+    keep their own programs: for an input that is cheap to compute apart and costly to compile inside the unit
+    that uses it (the PPO update's episode starts)."""
+
+    def __init__(self, first: BackgroundCompiled, second: BackgroundCompiled):
+        self.first, self.second = first, second
+
+    def __call__(self, *args):
+        return self.second(*args, self.first(*args))
+
+    def compile_in_background(self, abstract_args: Callable[[], tuple]) -> list[Future]:
+        """Both units' compiles, started (see `BackgroundCompiled.compile_in_background`)."""
+        return [self.first.compile_in_background(abstract_args),
+                self.second.compile_in_background(
+                    lambda: (*abstract_args(), jax.eval_shape(self.first.jitted, *abstract_args())))]

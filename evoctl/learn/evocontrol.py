@@ -37,7 +37,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo
-from evoctl.learn.aot import LOWERING, BackgroundCompiled, Once
+from evoctl.learn.aot import LOWERING, BackgroundCompiled, Composed, Once
 
 PPO_PHASE, ES_PHASE, DONE = 0, 1, 2
 PHASE_NAMES = {PPO_PHASE: "ppo", ES_PHASE: "es", DONE: "done"}
@@ -153,8 +153,8 @@ class EvoControl:
         uses: the initial state (`init`: not for a resumed run), the PPO update (`ppo`: not when a Ray learner runs
         it), the ES evaluation of a chunk (`evaluate`: not when Ray workers do) and PGPE's tell. The training loop then
         finds each unit compiled, or waits for it; the ES units compile while the PPO phase runs."""
-        units = (self._init_jit, self._ppo_update, self._evaluate_chunk, self._tell, self.ppo, self.pgpe_cfg,
-                 self.state_shapes)
+        units = (self._init_jit, self._ppo_update, self._ppo_starts, self._ppo_step, self._evaluate_chunk, self._tell,
+                 self.ppo, self.pgpe_cfg, self.state_shapes)
         del units  # built here, in this thread: cached_property is not thread-safe
         state = self.state_shapes  # traced where a unit's program is not cached, and for the initial state's structure
         started = self._background_compiles
@@ -164,7 +164,7 @@ class EvoControl:
             started.append(self._init_jit.compile_in_background(lambda: ()))
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
         if ppo and self.updates_per_section > 0:
-            started.append(self._ppo_update.compile_in_background(lambda: (state(),)))
+            started.extend(self._ppo_update.compile_in_background(lambda: (state(),)))
         if self.is_evocontrol and self.generations > 0:
             if evaluate:
                 def chunk_args():
@@ -276,9 +276,23 @@ class EvoControl:
 
     # --- the compiled units -------------------------------------------------------------------------------------
     @cached_property
-    def _ppo_update(self) -> Callable:
-        def update(state: EvoState):
-            new_ppo, metrics = self.ppo.update(state.ppo, self.beta(state))
+    def _ppo_update(self) -> Composed:
+        """One PPO update: `(state) -> (state, metrics)`, in two programs (the episode starts, then the update)."""
+        return Composed(self._ppo_starts, self._ppo_step)
+
+    @cached_property
+    def _ppo_starts(self) -> BackgroundCompiled:
+        def starts(state: EvoState):
+            return tuple(jax.tree_util.tree_leaves(self.ppo.episode_starts(state.ppo)))  # flat: a describable output
+
+        return self._unit("ppo_episode_starts", starts)
+
+    @cached_property
+    def _ppo_step(self) -> BackgroundCompiled:
+        def update(state: EvoState, starts: tuple):
+            # The starts have the structure of an env's episode carry, stacked over steps and envs.
+            starts = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state.ppo.env_state.carry), starts)
+            new_ppo, metrics = self.ppo.update(state.ppo, self.beta(state), starts)
             return state.replace(ppo=new_ppo, step=state.step + 1), metrics
 
         return self._unit("ppo_update", update)

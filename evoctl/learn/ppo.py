@@ -205,18 +205,24 @@ class PPO:
         )
 
     # --- rollout ---------------------------------------------------------------------------------------------
-    def _rollout(self, state: PPOState, key: jax.Array, beta: BetaParams):
-        c, net = self.cfg, self.network
-        step_env = jax.vmap(self.env.step, in_axes=(0, 0, None))
+    def episode_starts(self, state: PPOState):
+        """Where each env goes on if its episode ends at a step of the next rollout: (num_steps, num_envs, ...)."""
+        starts = jax.vmap(self.env.episode_starts, in_axes=(0, None))(state.env_state.key, self.cfg.num_steps)
+        return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), starts)
 
-        def step(carry, k):
+    def _rollout(self, state: PPOState, key: jax.Array, beta: BetaParams, starts):
+        c, net = self.cfg, self.network
+        step_env = jax.vmap(self.env.step, in_axes=(0, 0, None, 0))
+
+        def step(carry, xs):
+            k, start = xs
             obs_norm, rew_norm, env_state = carry
             obs = obs_norm.normalize(env_state.obs)
             mean, log_std, value = net.apply(state.params, obs)
             action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
             log_prob = gaussian_log_prob(action, mean, log_std)
             # PureJaxRL's ClipAction: the env gets the clipped action, the buffer keeps the sample.
-            env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0), beta)
+            env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0), beta, start)
             done = env_state.terminated | env_state.truncated
             obs_norm = obs_norm.update(env_state.obs)
             reward = env_state.reward
@@ -237,7 +243,7 @@ class PPO:
 
         keys = jax.random.split(key, c.num_steps)
         (obs_norm, rew_norm, env_state), traj = jax.lax.scan(
-            step, (state.obs_norm, state.rew_norm, state.env_state), keys
+            step, (state.obs_norm, state.rew_norm, state.env_state), (keys, starts)
         )
         return state.replace(obs_norm=obs_norm, rew_norm=rew_norm, env_state=env_state), traj
 
@@ -269,11 +275,13 @@ class PPO:
         return total, aux
 
     # --- update ----------------------------------------------------------------------------------------------
-    def update(self, state: PPOState, beta: BetaParams):
-        """One rollout (num_steps x num_envs high-level steps), then update_epochs x num_minibatches PPO steps."""
+    def update(self, state: PPOState, beta: BetaParams, starts=None):
+        """One rollout (num_steps x num_envs high-level steps), then update_epochs x num_minibatches PPO steps.
+        `starts`: `episode_starts(state)`, when it was computed apart (the same bits either way)."""
         c = self.cfg
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
-        state, traj = self._rollout(state, k_roll, beta)
+        starts = self.episode_starts(state) if starts is None else starts
+        state, traj = self._rollout(state, k_roll, beta, starts)
 
         # Bootstrap values: V(final_obs_t) with the parameters that collected the rollout.
         _, _, next_values = self.network.apply(state.params, traj.final_obs)

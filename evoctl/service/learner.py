@@ -29,7 +29,8 @@ class PPOLearner:
     def __init__(self, cfg: dict):
         self.ec = EvoControl.from_config(from_dict(cfg))
         # Compile now, from shapes (or load the stored program): a learner that answers is ready to update.
-        self.ec._ppo_update.compile_in_background(lambda: (self.ec.state_shapes(),)).result()
+        for compiled in self.ec._ppo_update.compile_in_background(lambda: (self.ec.state_shapes(),)):
+            compiled.result()
 
     def update(self, state):
         """(state, metrics) after one PPO update; numpy in, numpy out (no jax.Array crosses the object store)."""
