@@ -98,12 +98,12 @@ def setup():
 
 
 def test_an_ended_episode_goes_on_from_a_fresh_one_drawn_with_the_envs_own_key(setup):
-    """The auto-reset, now that the starts are built apart (`episode_starts`): every step but the episode's last
+    """The auto-reset, now that the starts are built apart (`episode_keys`): every step but the episode's last
     continues its episode; the last one continues from `init` of the key that step splits off the env's key."""
     env, bilevel, beta = setup["env"], setup["bilevel"], setup["beta"]
     steps = -(-bilevel.episode_steps // bilevel.G)  # 63: the last one runs the 8 low-level steps that remain
     state = env.reset(jax.random.PRNGKey(3))
-    starts = jax.jit(env.episode_starts, static_argnums=1)(state.key, steps)
+    starts = jax.jit(lambda k: jax.vmap(bilevel.init)(env.episode_keys(k, steps)))(state.key)
     step = jax.jit(env.step)
     action, rewards = jnp.full((env.action_size,), 0.3), 0.0
     for s in range(steps):

@@ -181,24 +181,23 @@ class HighLevelEnv:
         false = jnp.zeros((), bool)
         return HLState(carry, obs, zero, false, false, obs, zero, zero, k_next)
 
-    def episode_starts(self, key: jax.Array, steps: int) -> Carry:
-        """The fresh episode each of the next `steps` steps of an env with this key would begin if its episode
-        ended there, stacked (steps, ...): each step takes its episode's key from the env's key chain, whether or
-        not it is used. Built outside the rollout (PPO's `episode_starts` unit), so the rollout's program holds no
-        reset (it was a third of the PPO update's program) and this small one compiles beside it."""
+    def episode_keys(self, key: jax.Array, steps: int) -> jax.Array:
+        """The keys of the fresh episodes that each of the next `steps` steps of an env with this key would begin
+        if its episode ended there, (steps, 2): each step splits one off the env's key chain, used or not. PPO
+        builds those episodes (`BiLevel.init`) outside its rollout, so the rollout's program holds no reset."""
 
         def next_key(k, _):
             k, k_ep = jax.random.split(k)
             return k, k_ep
 
-        return jax.vmap(self.bilevel.init)(jax.lax.scan(next_key, key, None, length=steps)[1])
+        return jax.lax.scan(next_key, key, None, length=steps)[1]
 
     def step(self, state: HLState, action: jax.Array, beta: BetaParams, start: Carry) -> HLState:
-        """One high-level step; where it ends the episode, the env goes on from `start` (this step's entry of
-        `episode_starts`)."""
+        """One high-level step; where it ends the episode, the env goes on from `start` (`BiLevel.init` of this
+        step's entry of `episode_keys`)."""
         carry, reward, _ = self.bilevel.high_level_step(state.carry, action, beta)
         truncated = carry.t >= self.bilevel.episode_steps
-        key, _ = jax.random.split(state.key)  # the same chain `episode_starts` followed
+        key, _ = jax.random.split(state.key)  # the chain `episode_keys` follows
         next_carry = jax.tree_util.tree_map(lambda a, b: jnp.where(truncated, a, b), start, carry)
         ep_return = state.episode_return + reward
         return HLState(

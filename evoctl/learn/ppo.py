@@ -206,9 +206,12 @@ class PPO:
 
     # --- rollout ---------------------------------------------------------------------------------------------
     def episode_starts(self, state: PPOState):
-        """Where each env goes on if its episode ends at a step of the next rollout: (num_steps, num_envs, ...)."""
-        starts = jax.vmap(self.env.episode_starts, in_axes=(0, None))(state.env_state.key, self.cfg.num_steps)
-        return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), starts)
+        """Where each env goes on if its episode ends at a step of the next rollout: (num_steps, num_envs, ...).
+        One flat vmap of the reset over all of them (a nested one compiled 1.5 s longer on a CPU)."""
+        steps, envs = self.cfg.num_steps, self.cfg.num_envs
+        keys = jax.vmap(self.env.episode_keys, in_axes=(0, None))(state.env_state.key, steps)  # (envs, steps, 2)
+        starts = jax.vmap(self.env.bilevel.init)(jnp.swapaxes(keys, 0, 1).reshape(steps * envs, -1))
+        return jax.tree_util.tree_map(lambda x: x.reshape(steps, envs, *x.shape[1:]), starts)
 
     def _rollout(self, state: PPOState, key: jax.Array, beta: BetaParams, starts):
         c, net = self.cfg, self.network
