@@ -24,16 +24,16 @@ A)
   timeout 330 python3 benchmarks/paper_run.py --log-compiles --keep-runs "$runs" --out "$out" 2>&1 \
     | tee "$out/paper_run.out"
   echo "paper run done after $(( $(date +%s) - t0 )) s"
-  # In-process on a GPU runs without --xla_gpu_deterministic_ops: are two runs of one config the same bits?
+  # Are two runs of one config the same bits on a GPU (evoctl asks XLA for deterministic GPU ops)?
   python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/run-1-warm" 2>&1 | tee "$out/same_params-cold-warm.out"
   # CPU workers on the GPU host: JAX on the CPU, so the workers reserve no GPU (see ray_overhead.py).
   JAX_PLATFORMS=cpu timeout "$(left)" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
     --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
   ;;
 B)
-  # ES workers on a GPU run with deterministic ops (actor_env); the in-process run does not. What do they cost?
-  XLA_FLAGS= timeout 100 python3 benchmarks/profile_es.py --variants es,ppo --tag default-ops --out "$out" 2>&1 \
-    | tee -a "$out/profile_es-det.out"
+  # evoctl asks XLA for deterministic GPU ops (evoctl/__init__.py). What do they cost?
+  XLA_FLAGS=--xla_gpu_deterministic_ops=false timeout 100 python3 benchmarks/profile_es.py --variants es,ppo \
+    --tag default-ops --out "$out" 2>&1 | tee -a "$out/profile_es-det.out"
   XLA_FLAGS=--xla_gpu_deterministic_ops=true timeout 100 python3 benchmarks/profile_es.py --variants es,ppo \
     --tag deterministic-ops --out "$out" 2>&1 | tee -a "$out/profile_es-det.out"
   echo "determinism cost done after $(( $(date +%s) - t0 )) s"

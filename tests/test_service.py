@@ -158,6 +158,22 @@ def test_workers_flag_and_actor_env():
     assert cpu["JAX_PLATFORMS"] == "cpu" and "JAX_PLATFORMS" not in gpu
 
 
+def test_every_evoctl_process_asks_for_deterministic_gpu_ops_unless_told_otherwise():
+    """In-process runs and Ray actors alike: the same flags, so the same bits on a GPU (CPUs ignore the flag)."""
+    show = "import evoctl, os; print(os.environ['XLA_FLAGS'])"
+
+    def flags(xla_flags):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        if xla_flags is not None:
+            env["XLA_FLAGS"] = xla_flags
+        return subprocess.run([sys.executable, "-c", show], env=env, capture_output=True, text=True,
+                              check=True).stdout.split()
+
+    assert flags(None) == ["--xla_gpu_deterministic_ops=true"]
+    assert flags("--xla_dump_to=/tmp/x") == ["--xla_dump_to=/tmp/x", "--xla_gpu_deterministic_ops=true"]
+    assert flags("--xla_gpu_deterministic_ops=false") == ["--xla_gpu_deterministic_ops=false"]
+
+
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):
     calls = []
     monkeypatch.setattr(ray, "is_initialized", lambda: False)

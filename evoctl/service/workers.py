@@ -90,7 +90,7 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
     same bits on any worker; a worker that reserved no GPU runs JAX on the CPU even on a GPU node (else it would
     take GPU memory Ray gave to others). The driver's persistent compilation cache, if any, is shared."""
     flags = os.environ.get("XLA_FLAGS", "").split()
-    if gpu:
+    if gpu and not any(f.startswith("--xla_gpu_deterministic_ops") for f in flags):  # as evoctl/__init__ does
         flags.append("--xla_gpu_deterministic_ops=true")
     elif single_thread:
         flags.append("--xla_cpu_multi_thread_eigen=false")
