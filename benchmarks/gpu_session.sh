@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements benchmarks/results/NOTES.md still lacks, in parts that each end inside 10 minutes (560 s
 # budgets; each step under its own timeout, so a slow one leaves the next its time):
-#   bash benchmarks/gpu_session.sh A OUT   # the paper run, cold then warm cache, and are the two the same bits?;
+#   bash benchmarks/gpu_session.sh A OUT   # the paper run: cold, warm, cold again; are they the same bits?;
 #                                          # CPU ES workers 1/2/4/8 on the GPU host
 #   bash benchmarks/gpu_session.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
 #                                          # Ray with one GPU worker against in-process
@@ -21,23 +21,27 @@ nvidia-smi -L 2>/dev/null
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
 case "$part" in
 A)
-  timeout 330 python3 benchmarks/paper_run.py --log-compiles --keep-runs "$runs" --out "$out" 2>&1 \
-    | tee "$out/paper_run.out"
-  echo "paper run done after $(( $(date +%s) - t0 )) s"
-  # Are two runs of one config the same bits on a GPU (evoctl asks XLA for deterministic GPU ops)?
-  python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/run-1-warm" 2>&1 | tee "$out/same_params-cold-warm.out"
+  # Cold, warm (the cold run's executables, from the cache), and cold again (compiled, and autotuned, anew).
+  timeout 330 python3 benchmarks/paper_run.py --runs cold warm cold --log-compiles --keep-runs "$runs" --out "$out" \
+    2>&1 | tee "$out/paper_run.out"
+  echo "paper runs done after $(( $(date +%s) - t0 )) s"
+  # The same bits on a GPU? Same executables (cold vs warm), and separately compiled ones (cold vs cold).
+  for other in run-1-warm run-2-cold; do
+    python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/$other" 2>&1 | tee -a "$out/same_params.out"
+  done
   # CPU workers on the GPU host: JAX on the CPU, so the workers reserve no GPU (see ray_overhead.py).
   JAX_PLATFORMS=cpu timeout "$(left)" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
     --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
   ;;
 B)
-  # evoctl asks XLA for deterministic GPU ops (evoctl/__init__.py). What do they cost?
-  XLA_FLAGS=--xla_gpu_deterministic_ops=false timeout 100 python3 benchmarks/profile_es.py --variants es,ppo \
-    --tag default-ops --out "$out" 2>&1 | tee -a "$out/profile_es-det.out"
-  XLA_FLAGS=--xla_gpu_deterministic_ops=true timeout 100 python3 benchmarks/profile_es.py --variants es,ppo \
-    --tag deterministic-ops --out "$out" 2>&1 | tee -a "$out/profile_es-det.out"
+  # The ES generation with nondeterministic GPU ops allowed, excluded (evoctl's default), and fully deterministic
+  # (which also turns autotuning off).
+  for tagged in nondet:--xla_gpu_exclude_nondeterministic_ops=false default: strict:--xla_gpu_deterministic_ops=true; do
+    XLA_FLAGS=${tagged#*:} timeout 90 python3 benchmarks/profile_es.py --variants es --tag "ops-${tagged%%:*}" \
+      --out "$out" 2>&1 | tee -a "$out/profile_es-determinism.out"
+  done
   echo "determinism cost done after $(( $(date +%s) - t0 )) s"
-  timeout 300 python3 benchmarks/throughput.py --preset paper --skip-ray --out "$out" 2>&1 | tee "$out/throughput.out"
+  timeout 250 python3 benchmarks/throughput.py --preset paper --skip-ray --out "$out" 2>&1 | tee "$out/throughput.out"
   echo "throughput done after $(( $(date +%s) - t0 )) s"
   timeout "$(left)" python3 benchmarks/ray_overhead.py "${paper_es[@]}" --set es.chunk=512 --workers 1 --repeats 3 \
     --out "$out" 2>&1 | tee "$out/ray_gpu.out"

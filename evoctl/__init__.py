@@ -10,11 +10,12 @@ __version__ = "0.1.0"
 warnings.filterwarnings("ignore", module=r"brax\..*")
 warnings.filterwarnings("ignore", message=r".*Brax System, piplines.*")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# The same bits from every run on a GPU too (resume, any number of workers): XLA's GPU scatter-adds (MJX's segment
-# sums) otherwise use atomics, whose order varies from run to run. ES workers get the flag as well
-# (service.workers.actor_env); XLA_FLAGS=--xla_gpu_deterministic_ops=false turns it off. CPUs ignore it.
-if "--xla_gpu_deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_deterministic_ops=true".strip()
+# No run-to-run variation on a GPU either: without this flag XLA's GPU scatter-adds (MJX's segment sums) use
+# atomics, whose order varies. It keeps autotuning, so two processes that compile a unit each (a cleared cache,
+# another host) can still pick other kernels; --xla_gpu_deterministic_ops=true (in XLA_FLAGS) rules that out too,
+# at autotuning's cost. Ray actors inherit these flags (service.workers.actor_env). CPUs ignore both.
+if "deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_exclude_nondeterministic_ops=true".strip()
 logging.getLogger("absl").setLevel(logging.ERROR)
 
 # mujoco.mjx prints "Failed to import warp" to stdout when the optional GPU-Warp backend is absent (we use MJX's

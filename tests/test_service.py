@@ -153,13 +153,13 @@ def test_workers_flag_and_actor_env():
     cpu, gpu = actor_env(gpu=False), actor_env(gpu=True)
     assert cpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == gpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
     assert "--xla_cpu_multi_thread_eigen=false" in cpu["XLA_FLAGS"].split()
-    assert "--xla_gpu_deterministic_ops=true" in gpu["XLA_FLAGS"].split()
+    assert "--xla_gpu_exclude_nondeterministic_ops=true" in gpu["XLA_FLAGS"].split()  # the driver's (evoctl's)
     # A worker without a GPU reservation must not touch a GPU node's GPU.
     assert cpu["JAX_PLATFORMS"] == "cpu" and "JAX_PLATFORMS" not in gpu
 
 
-def test_every_evoctl_process_asks_for_deterministic_gpu_ops_unless_told_otherwise():
-    """In-process runs and Ray actors alike: the same flags, so the same bits on a GPU (CPUs ignore the flag)."""
+def test_every_evoctl_process_excludes_nondeterministic_gpu_ops_unless_told_otherwise():
+    """In-process runs and Ray actors alike, unless XLA_FLAGS already chooses (CPUs ignore the flags)."""
     show = "import evoctl, os; print(os.environ['XLA_FLAGS'])"
 
     def flags(xla_flags):
@@ -169,9 +169,10 @@ def test_every_evoctl_process_asks_for_deterministic_gpu_ops_unless_told_otherwi
         return subprocess.run([sys.executable, "-c", show], env=env, capture_output=True, text=True,
                               check=True).stdout.split()
 
-    assert flags(None) == ["--xla_gpu_deterministic_ops=true"]
-    assert flags("--xla_dump_to=/tmp/x") == ["--xla_dump_to=/tmp/x", "--xla_gpu_deterministic_ops=true"]
-    assert flags("--xla_gpu_deterministic_ops=false") == ["--xla_gpu_deterministic_ops=false"]
+    assert flags(None) == ["--xla_gpu_exclude_nondeterministic_ops=true"]
+    assert flags("--xla_dump_to=/tmp/x") == ["--xla_dump_to=/tmp/x", "--xla_gpu_exclude_nondeterministic_ops=true"]
+    for chosen in ("--xla_gpu_deterministic_ops=true", "--xla_gpu_exclude_nondeterministic_ops=false"):
+        assert flags(chosen) == [chosen]
 
 
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):
