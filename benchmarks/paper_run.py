@@ -117,7 +117,8 @@ def main(argv=None) -> int:
         for i, kind in enumerate(args.runs):
             if kind == "cold" and i > 0:
                 cache = str(Path(tmp) / f"jax-cache-{i}")
-            log = Path(args.out) / f"paper_run-{result['device']}-{kind}.log" if args.log_compiles else None
+            name = kind if kind not in args.runs[:i] else f"{kind}-{i}"  # a second cold run keeps the first's log
+            log = Path(args.out) / f"paper_run-{result['device']}-{name}.log" if args.log_compiles else None
             r = {"cache": kind, **one_run(args.config, args.overrides, cache, runs / f"run-{i}-{kind}", log)}
             result["runs"].append(r)
             print(f"{kind} cache: {r['total_s']:.1f} s = {r['before_loop_s']:.1f} before the loop + {r['loop_s']:.1f} "
