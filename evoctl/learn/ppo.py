@@ -280,7 +280,8 @@ class PPO:
     # --- update ----------------------------------------------------------------------------------------------
     def update(self, state: PPOState, beta: BetaParams, starts=None):
         """One rollout (num_steps x num_envs high-level steps), then update_epochs x num_minibatches PPO steps.
-        `starts`: `episode_starts(state)`, when it was computed apart (the same bits either way)."""
+        `starts`: `episode_starts(state)`, when it was computed apart. It is computed here otherwise, which learns the
+        same bits; only a just-reset physics state's derived fields may differ in the last bits."""
         c = self.cfg
         key, k_roll, k_epochs = jax.random.split(state.key, 3)
         starts = self.episode_starts(state) if starts is None else starts
