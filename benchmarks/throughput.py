@@ -164,9 +164,12 @@ def es_generation(ec: EvoControl, state, workers: list[int], skip_ray: bool) -> 
         ec.evaluate_slice(inputs, 0, e.pop_size)
         best = min(best, time.perf_counter() - t)
     steps = e.pop_size * e.rollouts * ec.bilevel.episode_steps
+    fitness = jnp.asarray(ec.evaluate_slice(inputs, 0, e.pop_size))
+    tell_first, tell_best = timed(lambda s, f: ec._tell(s, f)[0], state, fitness)
     out = {"pop_size": e.pop_size, "rollouts": e.rollouts, "chunk": e.chunk, "in_process_s": best,
-           "steps_per_s": steps / best, "compile_s": first - best, "ray": []}
-    print(f"  ES generation in-process: {best:.3f} s ({steps / best:,.0f} steps/s)")
+           "steps_per_s": steps / best, "compile_s": first - best, "tell_s": tell_best,
+           "tell_compile_s": tell_first - tell_best, "ray": []}
+    print(f"  ES generation in-process: {best:.3f} s ({steps / best:,.0f} steps/s); tell {tell_best * 1e3:.1f} ms")
     if skip_ray:
         return out
     try:
@@ -195,22 +198,24 @@ def es_generation(ec: EvoControl, state, workers: list[int], skip_ray: bool) -> 
 
 
 def ppo_rate(ec: EvoControl, state) -> dict:
-    fn = ec._ppo_update
-    t = time.perf_counter()
-    s, _ = fn(state)
-    jax.block_until_ready(s)
-    first = time.perf_counter() - t
-    best = float("inf")
+    """A PPO update at the config's sizes, and the compile of each of its two programs (the episode starts and the
+    update proper: first call less a steady one)."""
+    starts_first, starts_best = timed(ec._ppo_starts, state)
+    starts = ec._ppo_starts(state)
+    step_first, step_best = timed(lambda s, st: ec._ppo_step(s, st)[0], state, starts)
+    s, best = state, float("inf")
     for _ in range(3):
         t = time.perf_counter()
-        s, _ = fn(s)
+        s, _ = ec._ppo_update(s)
         jax.block_until_ready(s)
         best = min(best, time.perf_counter() - t)
     p = ec.cfg.ppo
     hl = p.num_envs * p.num_steps
-    print(f"  PPO update: {best:.3f} s, {hl / best:,.0f} high-level steps/s")
-    return {"num_envs": p.num_envs, "num_steps": p.num_steps, "update_s": best, "hl_steps_per_s": hl / best,
-            "compile_s": first - best}
+    print(f"  PPO update: {best:.3f} s ({starts_best:.3f} s of it the episode starts), {hl / best:,.0f} high-level "
+          f"steps/s")
+    return {"num_envs": p.num_envs, "num_steps": p.num_steps, "update_s": best, "episode_starts_s": starts_best,
+            "hl_steps_per_s": hl / best,
+            "compile_s": {"ppo_episode_starts": starts_first - starts_best, "ppo_update": step_first - step_best}}
 
 
 def checkpoint_cost(ec: EvoControl, state) -> dict:
@@ -283,7 +288,8 @@ def main(argv=None) -> int:
     n_ppo = ec.sections * ec.updates_per_section
     n_es = sum(ec._evolves(k) for k in range(ec.sections)) * ec.generations
     result["estimated_run_s"] = n_ppo * result["ppo"]["update_s"] + n_es * result["es"]["in_process_s"]
-    compile_s.update({"ppo_update": result["ppo"]["compile_s"], "es_chunk": result["es"]["compile_s"]})
+    compile_s.update({**result["ppo"]["compile_s"], "es_chunk": result["es"]["compile_s"],
+                      "tell": result["es"]["tell_compile_s"]})
     result["compile_s"] = compile_s
     r = result["ratios"]
     print(f"  ES / ceiling(beta_NN, shared) = {r['es_over_ceiling_with_beta_nn']:.2f}, ES / ceiling(beta_NN, per member) "
