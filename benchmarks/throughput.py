@@ -161,10 +161,10 @@ def es_generation(ec: EvoControl, state, workers: list[int], skip_ray: bool) -> 
     best = float("inf")
     for _ in range(3):
         t = time.perf_counter()
-        ec.evaluate_slice(inputs, 0, e.pop_size)
+        fitness = ec.evaluate_slice(inputs, 0, e.pop_size)
         best = min(best, time.perf_counter() - t)
     steps = e.pop_size * e.rollouts * ec.bilevel.episode_steps
-    fitness = jnp.asarray(ec.evaluate_slice(inputs, 0, e.pop_size))
+    fitness = jnp.asarray(fitness)
     tell_first, tell_best = timed(lambda s, f: ec._tell(s, f)[0], state, fitness)
     out = {"pop_size": e.pop_size, "rollouts": e.rollouts, "chunk": e.chunk, "in_process_s": best,
            "steps_per_s": steps / best, "compile_s": first - best, "tell_s": tell_best,

@@ -123,7 +123,7 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
     from evoctl.learn.evocontrol import EvoControl
 
     traced = []
-    for cls, name in ((ppo.PPO, "update"), (BiLevel, "episode_return")):
+    for cls, name in ((ppo.PPO, "update"), (ppo.PPO, "episode_starts"), (BiLevel, "episode_return")):
         real = getattr(cls, name)
         monkeypatch.setattr(cls, name, lambda *a, _real=real, _name=name, **k: traced.append(_name) or _real(*a, **k))
 
@@ -140,7 +140,7 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
         return state, ppo_metrics, fitness, told, tell_metrics
 
     first = run_units(EvoControl(cfg, build_bilevel(cfg)))
-    assert {"update", "episode_return"} <= set(traced)
+    assert {"update", "episode_starts", "episode_return"} <= set(traced)
     traced.clear()
     second_ec = EvoControl(cfg, build_bilevel(cfg))
     second = run_units(second_ec)
