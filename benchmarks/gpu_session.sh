@@ -5,20 +5,17 @@
 #                                          # CPU ES workers 1/2/4/8 on the GPU host
 #   bash benchmarks/gpu_session.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
 #                                          # Ray with one GPU worker against in-process
-#   bash benchmarks/gpu_session.sh C OUT   # part A with nondeterministic GPU ops allowed (part B: excluding them
-#                                          # made ES 3x slower), CPU workers, then one cold run with the default
 #   bash benchmarks/gpu_session.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
 #                                          # workers; the paper run on every GPU against one GPU, bit for bit
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, B, C or M}
+part=${1:?A, B or M}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
 t0=$(date +%s)
-budget=${BUDGET_S:-560}
-left() { echo $(( budget - ($(date +%s) - t0) )); }
+left() { echo $(( 560 - ($(date +%s) - t0) )); }
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
@@ -49,25 +46,6 @@ B)
   timeout "$(left)" python3 benchmarks/ray_overhead.py "${paper_es[@]}" --set es.chunk=512 --workers 1 --repeats 3 \
     --out "$out" 2>&1 | tee "$out/ray_gpu.out"
   ;;
-C)
-  # Are runs with nondeterministic ops allowed the same bits anyway? Same executables (cold vs warm) and
-  # separately compiled ones (cold vs cold).
-  XLA_FLAGS=--xla_gpu_exclude_nondeterministic_ops=false timeout 250 python3 benchmarks/paper_run.py \
-    --runs cold warm cold --log-compiles --keep-runs "$runs" --out "$out/nondet" 2>&1 | tee "$out/paper_run.out"
-  echo "paper runs (nondeterministic ops allowed) done after $(( $(date +%s) - t0 )) s"
-  for other in run-1-warm run-2-cold; do
-    python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/$other" 2>&1 | tee -a "$out/same_params.out"
-  done
-  (cd "$out/nondet" && tar -czf ../paper_run-logs.tar.gz ./*.log && rm ./*.log)
-  t=$(left); [ "$t" -gt 170 ] && t=170
-  JAX_PLATFORMS=cpu timeout "$t" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
-    --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
-  echo "CPU workers done after $(( $(date +%s) - t0 )) s"
-  # The whole run with evoctl's default (nondeterministic ops excluded), if there is time for a cold one.
-  if [ "$(left)" -gt 110 ]; then
-    timeout "$(left)" python3 benchmarks/paper_run.py --runs cold --out "$out/default" 2>&1 | tee -a "$out/paper_run.out"
-  fi
-  ;;
 M)
   gpus=$(nvidia-smi -L | wc -l)
   sizes=$(for n in 1 2 4 8; do [ "$n" -le "$gpus" ] && echo $n; done)
@@ -81,6 +59,6 @@ M)
   done
   python3 benchmarks/same_params.py "$runs/ray-1" "$runs/ray-$gpus" 2>&1 | tee "$out/same_params-multi-gpu.out"
   ;;
-*) echo "part: A, B, C or M, got $part" >&2; exit 2 ;;
+*) echo "part: A, B or M, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"

@@ -10,12 +10,10 @@ __version__ = "0.1.0"
 warnings.filterwarnings("ignore", module=r"brax\..*")
 warnings.filterwarnings("ignore", message=r".*Brax System, piplines.*")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# No run-to-run variation on a GPU either: without this flag XLA's GPU scatter-adds (MJX's segment sums) use
-# atomics, whose order varies. It keeps autotuning, so two processes that compile a unit each (a cleared cache,
-# another host) can still pick other kernels; --xla_gpu_deterministic_ops=true (in XLA_FLAGS) rules that out too,
-# at autotuning's cost. Ray actors inherit these flags (service.workers.actor_env). CPUs ignore both.
-if "deterministic_ops" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_gpu_exclude_nondeterministic_ops=true".strip()
+# XLA's GPU flags stay as the user sets them. No scatter-add in evoctl's programs depends on the order of its
+# updates (tests/test_gpu_determinism.py), so XLA's atomics give the same bits every run; excluding
+# nondeterministic ops (--xla_gpu_exclude_nondeterministic_ops=true) made the ES generation 3x slower on an H200,
+# for a guarantee these programs already have. Ray actors inherit the driver's XLA_FLAGS (service.workers.actor_env).
 logging.getLogger("absl").setLevel(logging.ERROR)
 
 # mujoco.mjx prints "Failed to import warp" to stdout when the optional GPU-Warp backend is absent (we use MJX's

@@ -145,22 +145,23 @@ def test_slices_cover_the_population_in_whole_chunks(pop, chunk):
     assert plan_slices(10, 4, 2) == [(0, 8), (8, 2)]
 
 
-def test_workers_flag_and_actor_env():
+def test_workers_flag_and_actor_env(monkeypatch):
     assert parse_workers(None) is None and parse_workers("auto") == "auto" and parse_workers("3") == 3
     for bad in ("0", "-2", "two", "1.5"):
         with pytest.raises(ConfigError, match="--workers"):
             parse_workers(bad)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_exclude_nondeterministic_ops=true")  # a user's choice
     cpu, gpu = actor_env(gpu=False), actor_env(gpu=True)
     assert cpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == gpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
     assert "--xla_cpu_multi_thread_eigen=false" in cpu["XLA_FLAGS"].split()
-    assert "--xla_gpu_exclude_nondeterministic_ops=true" in gpu["XLA_FLAGS"].split()  # the driver's (evoctl's)
+    assert gpu["XLA_FLAGS"].split() == ["--xla_gpu_exclude_nondeterministic_ops=true"]  # the driver's, as they are
     # A worker without a GPU reservation must not touch a GPU node's GPU.
     assert cpu["JAX_PLATFORMS"] == "cpu" and "JAX_PLATFORMS" not in gpu
 
 
-def test_every_evoctl_process_excludes_nondeterministic_gpu_ops_unless_told_otherwise():
-    """In-process runs and Ray actors alike, unless XLA_FLAGS already chooses (CPUs ignore the flags)."""
-    show = "import evoctl, os; print(os.environ['XLA_FLAGS'])"
+def test_evoctl_leaves_xla_flags_as_the_user_set_them():
+    """No GPU flag is added behind the user's back (tests/test_gpu_determinism.py says why none is needed)."""
+    show = "import evoctl, os; print(os.environ.get('XLA_FLAGS', '<unset>'))"
 
     def flags(xla_flags):
         env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
@@ -169,10 +170,8 @@ def test_every_evoctl_process_excludes_nondeterministic_gpu_ops_unless_told_othe
         return subprocess.run([sys.executable, "-c", show], env=env, capture_output=True, text=True,
                               check=True).stdout.split()
 
-    assert flags(None) == ["--xla_gpu_exclude_nondeterministic_ops=true"]
-    assert flags("--xla_dump_to=/tmp/x") == ["--xla_dump_to=/tmp/x", "--xla_gpu_exclude_nondeterministic_ops=true"]
-    for chosen in ("--xla_gpu_deterministic_ops=true", "--xla_gpu_exclude_nondeterministic_ops=false"):
-        assert flags(chosen) == [chosen]
+    assert flags(None) == ["<unset>"]
+    assert flags("--xla_gpu_deterministic_ops=true") == ["--xla_gpu_deterministic_ops=true"]
 
 
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):

@@ -1,0 +1,59 @@
+"""A GPU run is the same bits every time without XLA's determinism flags: no floating-point scatter-add in any of
+a run's compiled units depends on the order of its updates (see scatter_order.py). This is what lets evoctl leave
+XLA's GPU defaults alone: `--xla_gpu_exclude_nondeterministic_ops=true` made the ES generation 3x slower on an
+H200 (benchmarks/results/NOTES.md, session 7). An environment added to the registry is checked here too; one that
+fails needs that flag for exact resumes on a GPU."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scatter_order import scatter_adds
+
+from evoctl.config import load_config
+from evoctl.envs import REGISTRY
+from evoctl.learn.evocontrol import _from_config_json
+
+
+def test_the_check_tells_order_dependent_scatter_adds_from_safe_ones():
+    def verdicts(fn, x=jnp.arange(1.0, 4.0)):
+        return [r.order_independent for r in scatter_adds(fn, x)]
+
+    three = np.array([0, 0, 0])
+    assert verdicts(lambda u: jnp.zeros(2).at[three].add(u)) == [False]  # three updates onto one element
+    assert verdicts(lambda u: jnp.ones(2).at[three[:2]].add(u[:2])) == [False]  # two onto a non-zero value
+    assert verdicts(lambda u: jnp.zeros(2).at[jnp.argsort(u)[:2] * 0].add(u[:2])) == [False]  # indices from data
+    assert verdicts(lambda u: jnp.zeros(2).at[three[:2]].add(u[:2])) == [True]  # two onto zero: same sum any order
+    assert verdicts(lambda u: jnp.ones(3).at[np.array([2, 0, 1])].add(u)) == [True]  # one each
+    assert verdicts(lambda u: jnp.zeros(2, jnp.int32).at[three].add(u.astype(jnp.int32))) == [True]  # exact
+    # Inside a vmap, a scan and a nested jit: batch elements never share a destination.
+    nested = jax.vmap(lambda u: jax.lax.scan(lambda c, _: (jax.jit(lambda c: c.at[three[:2]].add(1.0))(c), None),
+                                             jnp.zeros(2), None, length=3)[0])
+    assert [r.max_updates for r in scatter_adds(nested, jnp.zeros((5, 2)))] == [2]
+    windowed = jax.vmap(lambda u: jnp.zeros((2, 3)).at[three].add(jnp.ones((3, 3))))
+    assert [r.max_updates for r in scatter_adds(windowed, jnp.zeros(4))] == [3]
+
+
+@pytest.mark.parametrize("env", sorted(REGISTRY))
+def test_no_unit_of_a_run_sums_in_an_order_a_gpu_could_change(env):
+    cfg = load_config("configs/tiny.yaml", [f"env={env}"])
+    ec = _from_config_json(json.dumps(cfg.model_dump(mode="json")))
+    state = ec.state_shapes()
+    es = jax.eval_shape(ec._es_arrays, state)
+    units = {
+        "ppo_episode_starts": (ec._ppo_starts, (state,)),
+        "ppo_update": (ec._ppo_step, (state, jax.eval_shape(ec._ppo_starts.jitted, state))),
+        "evaluate_chunk": (ec._evaluate_chunk, (es["center"], es["std"], es["gen_key"],
+                                                np.arange(ec.chunk_size, dtype=np.int32), es["rho_params"],
+                                                es["alpha"])),
+        "tell": (ec._tell, (state, jnp.zeros(cfg.es.pop_size))),
+    }
+    for name, (unit, args) in units.items():
+        found = scatter_adds(unit.jitted, *args)
+        assert found or name == "tell", name  # MJX's segment sums are there to be checked
+        unsafe = [r for r in found if not r.order_independent]
+        assert not unsafe, (name, unsafe)
