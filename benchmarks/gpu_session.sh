@@ -15,7 +15,8 @@ out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
 t0=$(date +%s)
-left() { echo $(( 560 - ($(date +%s) - t0) )); }
+budget=${BUDGET_S:-560}  # a shorter part, where less device time is left
+left() { echo $(( budget - ($(date +%s) - t0) )); }
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
@@ -34,9 +35,9 @@ A)
     --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
   ;;
 B)
-  # The ES generation with nondeterministic GPU ops allowed, excluded (evoctl's default), and fully deterministic
-  # (which also turns autotuning off).
-  for tagged in nondet:--xla_gpu_exclude_nondeterministic_ops=false default: strict:--xla_gpu_deterministic_ops=true; do
+  # The ES generation with XLA's defaults (evoctl's: nondeterministic GPU ops allowed), with them excluded, and
+  # fully deterministic (which also turns autotuning off).
+  for tagged in default: exclude:--xla_gpu_exclude_nondeterministic_ops=true strict:--xla_gpu_deterministic_ops=true; do
     XLA_FLAGS=${tagged#*:} timeout 90 python3 benchmarks/profile_es.py --variants es --tag "ops-${tagged%%:*}" \
       --out "$out" 2>&1 | tee -a "$out/profile_es-determinism.out"
   done

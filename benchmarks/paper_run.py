@@ -108,8 +108,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import jax
 
-    result = {"device": device_name(), "jax": jax.__version__, "config": args.config, "overrides": args.overrides,
-              "runs": []}
+    result = {"device": device_name(), "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "config": args.config, "overrides": args.overrides, "runs": []}
     Path(args.out).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         cache = str(Path(tmp) / "jax-cache")

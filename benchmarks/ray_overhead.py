@@ -86,6 +86,7 @@ def summarise(times, sizes, cfg, args, same, moved) -> dict:
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
         "jax": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ray": ray.__version__,
         "config": os.path.relpath(args.config, ROOT),
         "overrides": DEFAULTS + args.overrides,

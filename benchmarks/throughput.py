@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -257,7 +258,8 @@ def main(argv=None) -> int:
     state = jax.block_until_ready(ec.init())
     compile_s["init"] = time.perf_counter() - t
     result = {"device": device_name(), "backend": jax.default_backend(), "preset": args.preset,
-              "config": cfg.model_dump(mode="json"), "jax": jax.__version__}
+              "config": cfg.model_dump(mode="json"), "jax": jax.__version__,
+              "xla_flags": os.environ.get("XLA_FLAGS", "")}
     result["ceiling"] = ceiling(ec, preset["batches"])
     result["ceiling_per_member"] = per_member_ceiling(ec)
     write_result(args.out, "throughput", result)  # kept if the machine is taken back later
