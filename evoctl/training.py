@@ -25,6 +25,8 @@ from evoctl.io.checkpoint import CheckpointManager, read_metadata
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import DONE, ES_PHASE, PHASE_NAMES, EvoControl, EvoState
 
+_PHASE_OF_NAME = {name: phase for phase, name in PHASE_NAMES.items()}
+
 FORMAT = "evoctl-run/1"
 
 
@@ -168,9 +170,10 @@ class Run:
         metrics = MetricsLogger(self.dir, truncate_after={"ppo": done, "es": done, "section": done})
         try:
             while info["phase"] != PHASE_NAMES[DONE]:
-                state, kind, unit_metrics = ec.advance(state, evaluate, ppo_update)
-                info = ec.progress(state)
-                scalars = _scalars(jax.device_get(unit_metrics))  # one batch of transfers, not one per metric
+                counters = (info["section"], _PHASE_OF_NAME[info["phase"]], info["step"])
+                state, kind, unit_metrics = ec.advance(state, evaluate, ppo_update, counters)
+                info, host_metrics = ec.progress_with(state, unit_metrics)  # one transfer a unit: ~1 ms on a GPU
+                scalars = _scalars(host_metrics)
                 if kind in ("ppo", "es", "section"):
                     values = dict(scalars)
                     if values.get("episodes", 1.0) == 0.0:  # no episode ended in this rollout: no return to report

@@ -222,7 +222,12 @@ class EvoControl:
     def progress(self, state: EvoState) -> dict:
         """Plain-Python progress (for checkpoints' metadata, logs and the progress bar); `state` on the device or
         on the host."""
-        section, phase, step, alpha = jax.device_get((state.section, state.phase, state.step, state.alpha))
+        return self.progress_with(state, None)[0]
+
+    def progress_with(self, state: EvoState, also):
+        """(`progress(state)`, a host copy of the pytree `also`) from one transfer, not two round trips."""
+        counters = (state.section, state.phase, state.step, state.alpha)
+        (section, phase, step, alpha), also = jax.device_get((counters, also))
         section, phase, step = int(section), int(phase), int(step)
         return {
             "section": section,
@@ -232,7 +237,7 @@ class EvoControl:
             "units_done": self.units_done(section, phase, step),
             "units_total": self.units_total,
             "env_steps": self.env_steps(section, phase, step),
-        }
+        }, also
 
     @property
     def units_per_section(self) -> int:
@@ -382,14 +387,16 @@ class EvoControl:
         state: EvoState,
         evaluate: Callable[[dict], np.ndarray] | None = None,
         ppo_update: Callable[[EvoState], tuple] | None = None,
+        counters: tuple[int, int, int] | None = None,
     ):
         """Run one unit of work: a PPO update, an ES generation, or a section end.
 
         `evaluate(inputs) -> fitness (pop_size,)` evaluates a generation; by default in-process. `ppo_update(state)
         -> (state, metrics)` stands in for `_ppo_update` (the Ray learner runs that same function). Returns
-        (state, kind, metrics) with kind "ppo", "es" or "section".
+        (state, kind, metrics) with kind "ppo", "es" or "section". `counters`: the state's (section, phase, step),
+        where the caller has them already (a device read fewer).
         """
-        section, phase, step = self.counters(state)
+        section, phase, step = counters if counters is not None else self.counters(state)
         if phase == DONE:
             return state, "done", {}
         if phase == PPO_PHASE:
