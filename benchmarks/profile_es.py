@@ -173,7 +173,7 @@ def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
             inputs = clock("es_inputs", ec.es_inputs, es_state)
             fitness = clock("evaluate", ec._evaluate_all, inputs)
             after, m = clock("tell", ec._tell, es_state, jnp.asarray(fitness, jnp.float32))
-            values = clock("progress_and_scalars", lambda: (ec.progress(after), _scalars(jax.device_get(m))))[1]
+            values = clock("progress_and_scalars", lambda: _scalars(ec.progress_with(after, m)[1]))  # as the loop
             clock("checkpoint_copy", jax.device_get, after)
             clock("checkpoint_copy_and_write", run._write, after, 0.0)  # the writer thread's work
             clock("metrics_log_and_flush", lambda: (metrics.log("es", i, values), metrics.flush()))
