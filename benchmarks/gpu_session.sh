@@ -2,7 +2,8 @@
 # The GPU measurements benchmarks/results/NOTES.md still lacks, in parts that each end inside 10 minutes (560 s
 # budgets; each step under its own timeout, so a slow one leaves the next its time):
 #   bash benchmarks/gpu_session.sh A OUT   # the paper run: cold, warm, cold again; are they the same bits?;
-#                                          # CPU ES workers 1/2/4/8 on the GPU host
+#                                          # CPU ES workers 1/2/4/8 on the GPU host (or A1, A2, A3: the three
+#                                          # steps one call each, about 150, 90 and 200 s)
 #   bash benchmarks/gpu_session.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
 #                                          # Ray with one GPU worker against in-process
 #   bash benchmarks/gpu_session.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
@@ -10,7 +11,7 @@
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, B or M}
+part=${1:?A, A1, A2, A3, B or M}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -20,20 +21,29 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
-case "$part" in
-A)
-  # Cold, warm (the cold run's executables, from the cache), and cold again (compiled, and autotuned, anew).
-  timeout 330 python3 benchmarks/paper_run.py --runs cold warm cold --log-compiles --keep-runs "$runs" --out "$out" \
+# Part A in three steps, each its own call if machines get taken back (a lost call then loses less): A1 and A2
+# leave their run directories on the machine for the next call while it stays warm.
+paper_runs() {  # cold and warm (the cold run's executables, from the cache): the same bits?
+  timeout 240 python3 benchmarks/paper_run.py --runs cold warm --log-compiles --keep-runs "$runs" --out "$out" \
     2>&1 | tee "$out/paper_run.out"
-  echo "paper runs done after $(( $(date +%s) - t0 )) s"
-  # The same bits on a GPU? Same executables (cold vs warm), and separately compiled ones (cold vs cold).
-  for other in run-1-warm run-2-cold; do
-    python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/$other" 2>&1 | tee -a "$out/same_params.out"
-  done
-  # CPU workers on the GPU host: JAX on the CPU, so the workers reserve no GPU (see ray_overhead.py).
-  JAX_PLATFORMS=cpu timeout "$(left)" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
+  python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/run-1-warm" 2>&1 | tee -a "$out/same_params.out"
+}
+second_cold_run() {  # compiled, and autotuned, anew: the same bits as the first cold run, if that one is here?
+  timeout 150 python3 benchmarks/paper_run.py --runs cold --keep-runs "$runs/second" --out "$out/second" \
+    2>&1 | tee -a "$out/paper_run.out"
+  [ -d "$runs/run-0-cold" ] && python3 benchmarks/same_params.py "$runs/run-0-cold" "$runs/second/run-0-cold" 2>&1 \
+    | tee -a "$out/same_params.out"
+}
+cpu_workers() {  # JAX on the CPU, so the workers reserve no GPU (see ray_overhead.py)
+  t=$(left); [ "$t" -gt 200 ] && t=200
+  JAX_PLATFORMS=cpu timeout "$t" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
     --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
-  ;;
+}
+case "$part" in
+A) paper_runs; second_cold_run; cpu_workers ;;
+A1) paper_runs ;;
+A2) second_cold_run ;;
+A3) cpu_workers ;;
 B)
   # The ES generation with XLA's defaults (evoctl's: nondeterministic GPU ops allowed), with them excluded, and
   # fully deterministic (which also turns autotuning off).
@@ -60,6 +70,6 @@ M)
   done
   python3 benchmarks/same_params.py "$runs/ray-1" "$runs/ray-$gpus" 2>&1 | tee "$out/same_params-multi-gpu.out"
   ;;
-*) echo "part: A, B or M, got $part" >&2; exit 2 ;;
+*) echo "part: A, A1, A2, A3, B or M, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"
