@@ -52,7 +52,7 @@ B)
       --out "$out" 2>&1 | tee -a "$out/profile_es-determinism.out"
   done
   echo "determinism cost done after $(( $(date +%s) - t0 )) s"
-  timeout 250 python3 benchmarks/throughput.py --preset paper --skip-ray --out "$out" 2>&1 | tee "$out/throughput.out"
+  timeout 300 python3 benchmarks/throughput.py --preset paper --skip-ray --out "$out" 2>&1 | tee "$out/throughput.out"
   echo "throughput done after $(( $(date +%s) - t0 )) s"
   timeout "$(left)" python3 benchmarks/ray_overhead.py "${paper_es[@]}" --set es.chunk=512 --workers 1 --repeats 3 \
     --out "$out" 2>&1 | tee "$out/ray_gpu.out"
