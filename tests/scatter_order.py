@@ -59,11 +59,12 @@ def _updates_per_element(operand_shape, indices, updates_shape, params) -> np.nd
 
 
 def _sub_jaxprs(eqn):
-    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr", "body_jaxpr", "cond_jaxpr"):
-        if name in eqn.params:
-            yield eqn.params[name]
-    for branch in eqn.params.get("branches", ()):
-        yield branch
+    """Every jaxpr in the equation's parameters, whatever the primitive (as `jax.extend.core.jaxprs_in_params`,
+    but keeping a closed jaxpr's consts)."""
+    for value in eqn.params.values():
+        for v in value if isinstance(value, tuple) else (value,):
+            if isinstance(v, (core.Jaxpr, core.ClosedJaxpr)):
+                yield v
 
 
 def _walk(jaxpr: core.Jaxpr, consts: list, values: list, out: list[ScatterAdd]) -> list:
@@ -86,9 +87,11 @@ def _walk(jaxpr: core.Jaxpr, consts: list, values: list, out: list[ScatterAdd]) 
             if rec.indices_known:
                 counts = _updates_per_element(eqn.invars[0].aval.shape, indices, eqn.invars[2].aval.shape, eqn.params)
                 rec.max_updates = int(counts.max(initial=0))
-                starts = np.asarray(operand) if operand is not _UNKNOWN else None
                 shared = counts >= 2
-                rec.collides_onto_nonzero = bool(np.any(shared & (starts != 0))) if starts is not None else bool(shared.any())
+                if operand is _UNKNOWN:
+                    rec.collides_onto_nonzero = bool(shared.any())
+                else:
+                    rec.collides_onto_nonzero = bool(np.any(shared & (np.asarray(operand) != 0)))
             out.append(rec)
         subs = list(_sub_jaxprs(eqn))
         results = [_UNKNOWN] * len(eqn.outvars)

@@ -86,10 +86,10 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
     """Environment of a JAX actor's process.
 
     Several JAX processes share a GPU or a host: no preallocation of GPU memory; on CPU, one Eigen thread per
-    process, so N actors on N cores do not spin N thread pools each; the driver's XLA flags, so a worker compiles
-    what the driver would (evoctl/__init__); a worker that reserved no GPU runs JAX on the CPU
-    even on a GPU node (else it would take GPU memory Ray gave to others). The driver's persistent compilation
-    cache, if any, is shared, so workers on its host run the executable it compiled."""
+    process, so N actors on N cores do not spin N thread pools each; the driver's XLA flags, as the user set them,
+    so a worker compiles what the driver would; a worker that reserved no GPU runs JAX on the CPU even on a GPU
+    node (else it would take GPU memory Ray gave to others). The driver's persistent compilation cache, if any, is
+    shared, so workers on its host run the executable it compiled."""
     flags = os.environ.get("XLA_FLAGS", "").split()  # the driver's
     if not gpu and single_thread:
         flags.append("--xla_cpu_multi_thread_eigen=false")
