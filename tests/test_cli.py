@@ -213,11 +213,34 @@ def test_the_loop_reads_the_device_in_batches(tmp_path, uninterrupted, monkeypat
             return _real(self, *args)
 
         monkeypatch.setattr(ArrayImpl, name, counting)
+    # And how many batched reads each unit makes (the writer thread's checkpoint copies are not the loop's).
+    batches, per_unit, real_get = [0], [], jax.device_get
+
+    def counting_get(tree):
+        if threading.get_ident() == loop_thread:
+            batches[0] += 1
+        return real_get(tree)
+
+    monkeypatch.setattr(jax, "device_get", counting_get)
+
+    def after_unit(info):
+        per_unit.append((info["kind"], batches[0]))
+        batches[0] = 0
+
     reference, cfg = uninterrupted
     run = Run.create(tmp_path / "run", cfg)
-    final = run.train()
+    final = run.train(progress=after_unit)
     monkeypatch.undo()
     assert reads == [], f"{len(reads)} scalar reads in the loop: {sorted(set(reads))}"
+    # One read a unit (its progress and metrics together); a generation also ships its inputs to the evaluator
+    # and reads each chunk's fitness.
+    chunks = -(-cfg.es.pop_size // run.ec.chunk_size)
+    expected = {"ppo": 1, "phase": 1, "section": 1, "es": 2 + chunks}
+    assert {kind for kind, _ in per_unit} == set(expected)
+    before_the_loop = 1  # the start state's progress
+    assert [n for _, n in per_unit] == [before_the_loop + expected[per_unit[0][0]]] + [
+        expected[kind] for kind, _ in per_unit[1:]
+    ], per_unit
     assert_same_bits(reference, final)
 
 
