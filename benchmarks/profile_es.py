@@ -170,8 +170,8 @@ def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
             return out
 
         for i in range(repeats + 1):  # the first round warms the pieces' own small compiles
-            inputs = clock("es_inputs", ec.es_inputs, es_state)
-            fitness = clock("evaluate", ec._evaluate_all, inputs)
+            inputs = clock("es_inputs", ec._es_arrays, es_state)  # as the loop, in-process
+            fitness = clock("evaluate", ec._population_fitness, inputs)
             after, m = clock("tell", ec._tell, es_state, jnp.asarray(fitness, jnp.float32))
             values = clock("progress_and_scalars", lambda: _scalars(ec.progress_with(after, m)[1]))  # as the loop
             clock("checkpoint_copy", jax.device_get, after)

@@ -232,10 +232,9 @@ def test_the_loop_reads_the_device_in_batches(tmp_path, uninterrupted, monkeypat
     final = run.train(progress=after_unit)
     monkeypatch.undo()
     assert reads == [], f"{len(reads)} scalar reads in the loop: {sorted(set(reads))}"
-    # One read a unit (its progress and metrics together); a generation also ships its inputs to the evaluator
-    # and reads each chunk's fitness.
-    chunks = -(-cfg.es.pop_size // run.ec.chunk_size)
-    expected = {"ppo": 1, "phase": 1, "section": 1, "es": 2 + chunks}
+    # One read a unit (its progress and metrics together): in-process, a generation's inputs and fitness stay on
+    # the device.
+    expected = {"ppo": 1, "phase": 1, "section": 1, "es": 1}
     assert {kind for kind, _ in per_unit} == set(expected)
     before_the_loop = 1  # the start state's progress
     assert [n for _, n in per_unit] == [before_the_loop + expected[per_unit[0][0]]] + [

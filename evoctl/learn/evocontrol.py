@@ -369,6 +369,11 @@ class EvoControl:
         """Fitness of members [start, start + count). Members are evaluated in fixed-size chunks (the last one
         padded) so a member's arithmetic never depends on which slice it came in: results are bitwise the same
         however the population is split."""
+        chunks = jax.device_get(self._chunk_fitness(inputs, start, count))  # one read for all the chunks
+        return np.concatenate(chunks) if chunks else np.zeros((0,), np.float32)
+
+    def _chunk_fitness(self, inputs: dict, start: int, count: int) -> list[jax.Array]:
+        """Members [start, start + count)'s fitness, on the device, a list of one array per chunk."""
         chunk = self.chunk_size
         out = []
         for lo in range(start, start + count, chunk):
@@ -378,8 +383,13 @@ class EvoControl:
             fit = self._evaluate_chunk(
                 inputs["center"], inputs["std"], inputs["gen_key"], idx, inputs["rho_params"], inputs["alpha"]
             )
-            out.append(np.asarray(jax.device_get(fit))[:n])
-        return np.concatenate(out) if out else np.zeros((0,), np.float32)
+            out.append(fit if n == chunk else fit[:n])
+        return out
+
+    def _population_fitness(self, inputs: dict) -> jax.Array:
+        """The whole generation's fitness, left on the device."""
+        chunks = self._chunk_fitness(inputs, 0, self.cfg.es.pop_size)
+        return chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks)
 
     # --- stepping the machine -----------------------------------------------------------------------------------
     def advance(
@@ -406,8 +416,10 @@ class EvoControl:
             return self._to_es_jit(state), "phase", {}
         # ES phase
         if step < self.generations and self._evolves(section):
-            inputs = self.es_inputs(state)
-            fitness = (evaluate or self._evaluate_all)(inputs)
+            if evaluate is None:  # in-process: the inputs and the fitness stay on the device (no round trip)
+                fitness = self._population_fitness(self._es_arrays(state))
+            else:
+                fitness = evaluate(self.es_inputs(state))
             state, metrics = self._tell(state, jnp.asarray(fitness, jnp.float32))
             return state, "es", metrics
         return self._end_section(state, section), "section", {"section_best_fitness": state.section_best_fitness}
@@ -415,9 +427,6 @@ class EvoControl:
     @cached_property
     def _to_es_jit(self) -> Callable:
         return jax.jit(lambda s: s.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32)))
-
-    def _evaluate_all(self, inputs: dict) -> np.ndarray:
-        return self.evaluate_slice(inputs, 0, self.cfg.es.pop_size)
 
     def _end_section(self, state: EvoState, section: int) -> EvoState:
         evolved = self._evolves(section) and self.generations > 0
