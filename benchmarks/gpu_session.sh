@@ -6,12 +6,14 @@
 #                                          # steps one call each, about 150, 90 and 200 s)
 #   bash benchmarks/gpu_session.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
 #                                          # Ray with one GPU worker against in-process
+#   bash benchmarks/gpu_session.sh T OUT   # two cold runs, XLA's autotuning choices dumped by the first and loaded
+#                                          # by the second: the same bits? (about 130 s)
 #   bash benchmarks/gpu_session.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
 #                                          # workers; the paper run on every GPU against one GPU, bit for bit
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B or M}
+part=${1:?A, A1, A2, A3, B, T or M}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -39,11 +41,21 @@ cpu_workers() {  # JAX on the CPU, so the workers reserve no GPU (see ray_overhe
   JAX_PLATFORMS=cpu timeout "$t" python3 benchmarks/ray_overhead.py --config configs/reacher1d-laptop.yaml \
     --workers 1 2 4 8 --repeats 2 --set es.chunk=8 --out "$out" 2>&1 | tee "$out/ray_cpu.out"
 }
+pinned_autotuning() {  # separately compiled, but with the kernels the first run's autotuning chose
+  at=$runs/autotune.textproto
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_dump_autotune_results_to=$at" timeout 120 python3 benchmarks/paper_run.py \
+    --runs cold --keep-runs "$runs/dumped" --out "$out/dumped" 2>&1 | tee -a "$out/paper_run.out"
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_load_autotune_results_from=$at" timeout 120 python3 benchmarks/paper_run.py \
+    --runs cold --keep-runs "$runs/loaded" --out "$out/loaded" 2>&1 | tee -a "$out/paper_run.out"
+  python3 benchmarks/same_params.py "$runs/dumped/run-0-cold" "$runs/loaded/run-0-cold" 2>&1 | tail -1 \
+    | tee -a "$out/same_params.out"
+}
 case "$part" in
 A) paper_runs; second_cold_run; cpu_workers ;;
 A1) paper_runs ;;
 A2) second_cold_run ;;
 A3) cpu_workers ;;
+T) pinned_autotuning ;;
 B)
   # The ES generation with XLA's defaults (evoctl's: nondeterministic GPU ops allowed), with them excluded, and
   # fully deterministic (which also turns autotuning off).
@@ -70,6 +82,6 @@ M)
   done
   python3 benchmarks/same_params.py "$runs/ray-1" "$runs/ray-$gpus" 2>&1 | tee "$out/same_params-multi-gpu.out"
   ;;
-*) echo "part: A, A1, A2, A3, B or M, got $part" >&2; exit 2 ;;
+*) echo "part: A, A1, A2, A3, B, T or M, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"
