@@ -8,6 +8,7 @@ session's JAX compilation cache. The population (12 = 3 chunks of 4) splits diff
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -213,34 +214,65 @@ class GpuProbe:
         return [str(i) for i in ray.get_gpu_ids()]
 
 
-def test_on_a_gpu_host_one_worker_per_gpu_and_the_learner_beside_one(cluster):
-    """`service.workers: auto` on a host with 4 GPUs (Ray's fake GPU resource: nothing here touches a GPU): 4 ES
-    workers, each on a GPU of its own, and the PPO learner placed beside one of them, with the options the pool and
-    the learner really ask for; a fifth worker would have to share a GPU, so it is not placed."""
+@contextlib.contextmanager
+def fake_gpu_node(cluster, num_cpus: int, num_gpus: int):
+    """A node with Ray's fake GPU resource for the test's duration (nothing touches a GPU); the later tests then
+    see the CPU-only cluster again."""
     c, _ = cluster
-    gpu_node = c.add_node(num_cpus=5, num_gpus=4)
+    node = c.add_node(num_cpus=num_cpus, num_gpus=num_gpus)
     c.wait_for_nodes()
-    probes = []
     try:
-        plan = plan_workers("auto", alive_nodes())
-        assert plan == WorkerPlan(4, 1.0, WORKER_GPUS)
-        env = actor_env(gpu=True)
-        probes = [GpuProbe.options(**worker_options(plan, env)).remote() for _ in range(plan.count)]
-        probes.append(GpuProbe.options(**learner_options(gpu=True)).remote())
-        *workers, learner_ids = ray.get([p.gpu_ids.remote() for p in probes], timeout=120)
-        assert sorted(i for ids in workers for i in ids) == ["0", "1", "2", "3"] and all(len(w) == 1 for w in workers)
-        assert len(learner_ids) == 1 and learner_ids[0] in {"0", "1", "2", "3"}
-        probes.append(GpuProbe.options(**worker_options(plan, env)).remote())
-        ready, _ = ray.wait([probes[-1].gpu_ids.remote()], timeout=5)
-        assert not ready
+        yield node
     finally:
-        for p in probes:
-            ray.kill(p)
-        c.remove_node(gpu_node)
+        c.remove_node(node)
         deadline = time.monotonic() + 60
         while any(n.get("GPU") for n in alive_nodes()) and time.monotonic() < deadline:
             time.sleep(0.5)
-    assert not any(n.get("GPU") for n in alive_nodes())  # the later tests see the CPU-only cluster again
+    assert not any(n.get("GPU") for n in alive_nodes())
+
+
+def test_on_a_gpu_host_one_worker_per_gpu_and_the_learner_beside_one(cluster):
+    """`service.workers: auto` on a host with 4 GPUs: 4 ES workers, each on a GPU of its own, and the PPO learner
+    placed beside one of them, with the options the pool and the learner really ask for; a fifth worker would have
+    to share a GPU, so it is not placed."""
+    probes = []
+    with fake_gpu_node(cluster, num_cpus=5, num_gpus=4):
+        try:
+            plan = plan_workers("auto", alive_nodes())
+            assert plan == WorkerPlan(4, 1.0, WORKER_GPUS)
+            env = actor_env(gpu=True)
+            probes = [GpuProbe.options(**worker_options(plan, env)).remote() for _ in range(plan.count)]
+            probes.append(GpuProbe.options(**learner_options(gpu=True)).remote())
+            *workers, learner_ids = ray.get([p.gpu_ids.remote() for p in probes], timeout=120)
+            assert sorted(i for ids in workers for i in ids) == ["0", "1", "2", "3"]
+            assert all(len(w) == 1 for w in workers)
+            assert len(learner_ids) == 1 and learner_ids[0] in {"0", "1", "2", "3"}
+            probes.append(GpuProbe.options(**worker_options(plan, env)).remote())
+            ready, _ = ray.wait([probes[-1].gpu_ids.remote()], timeout=5)
+            assert not ready
+        finally:
+            for p in probes:
+                ray.kill(p)
+
+
+def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
+    """GPU workers that compiled apart could autotune to other kernels, and so give other fitness bits: the pool
+    starts one, and the others only once it is ready (they then load its executable from the shared cache). Here on
+    fake GPUs (the workers run JAX on the CPU), the fitness is still the in-process one."""
+    with fake_gpu_node(cluster, num_cpus=3, num_gpus=3):
+        pool = ESWorkerPool(cfg, workers=3)
+        try:
+            assert pool.plan.num_gpus == WORKER_GPUS and pool.one_compiles_first
+            assert len(pool._workers) == 1, "one worker starts alone"
+            assert pool.wait_ready(3, READY_S) == 3
+            first, *others = sorted(pool.worker_info(), key=lambda w: w["started_unix"])
+            assert all(w["started_unix"] >= first["ready_unix"] for w in others), (first, others)
+            ec = EvoControl.from_config(cfg)
+            inputs = ec.es_inputs(ec._to_es_jit(ec.init()))
+            assert np.array_equal(pool.evaluate(inputs), ec.evaluate_slice(inputs, 0, cfg.es.pop_size))
+            assert pool.metrics()["workers"] == 3
+        finally:
+            pool.close()
 
 
 def test_one_two_three_workers_give_the_in_process_bits(cfg, reference, cluster, pool, learner, tmp_path):

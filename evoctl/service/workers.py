@@ -122,14 +122,17 @@ def _one_line(err: BaseException) -> str:
 @ray.remote(max_restarts=0)  # the pool replaces dead workers itself: a fresh actor, a fresh readiness signal
 class ESWorker:
     def __init__(self, cfg: dict):
+        self.started_unix = time.time()
         self.ec = EvoControl.from_config(from_dict(cfg))
         # Compile now with inputs of the right shapes (the values do not matter): a worker that answers `info` is
         # ready to evaluate at full speed.
         zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.ec.state_shapes())
         self.ec.evaluate_slice(self.ec.es_inputs(zeros), 0, self.ec.chunk_size)
+        self.ready_unix = time.time()
 
     def info(self) -> dict:
-        return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
+        return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id(),
+                "started_unix": self.started_unix, "ready_unix": self.ready_unix}
 
     def evaluate(self, inputs: dict, start: int, count: int) -> np.ndarray:
         return self.ec.evaluate_slice(inputs, start, count)
@@ -167,6 +170,10 @@ class ESWorkerPool:
         if num_gpus is not None:
             self.plan = replace(self.plan, num_gpus=num_gpus)
         self.env = actor_env(gpu=self.plan.num_gpus > 0)
+        # GPU workers start one at a time until one is ready: the others then load its executable from the shared
+        # compilation cache. Compiled apart, they could autotune to other kernels, and so give other fitness bits
+        # (benchmarks/results/NOTES.md, session 8); a CPU compile has no such choice.
+        self.one_compiles_first = self.plan.num_gpus > 0
         self.lost = 0  # workers lost over the pool's life
         self._workers: list[_Worker] = []
         self._last_problem = ""
@@ -186,7 +193,10 @@ class ESWorkerPool:
         self._grow()
 
     def _grow(self) -> None:
-        while len(self._workers) < self.target():
+        target = self.target()
+        if self.one_compiles_first and not self._ready():
+            target = min(target, 1)
+        while len(self._workers) < target:
             actor = ESWorker.options(**worker_options(self.plan, self.env)).remote(self.cfg)
             self._workers.append(_Worker(actor, actor.info.remote()))
 
@@ -207,13 +217,15 @@ class ESWorkerPool:
             pass
 
     def _check_ready(self, refs) -> None:
-        refs = set(refs)
+        refs, first = set(refs), not self._ready()
         for w in self._starting():
             if w.ready in refs:
                 try:
                     w.info = ray.get(w.ready)
                 except LOST as err:
                     self._drop(w, _one_line(err))
+        if first and self._ready() and self.one_compiles_first:
+            self._grow()  # the first ready GPU worker lets the others start
 
     def _poll(self) -> None:
         refs = [w.ready for w in self._starting()]
