@@ -274,6 +274,10 @@ def main(argv=None) -> int:
 
     best_nn = max(r["steps_per_s"] for r in result["ceiling"] if r["beta_nn"])
     best_raw = max(r["steps_per_s"] for r in result["ceiling"] if not r["beta_nn"])
+    # The ceiling at the generation's own batch (population x rollouts episodes), where the presets measure it: the
+    # best batch can be larger than any generation fills.
+    episodes = cfg.es.pop_size * cfg.es.rollouts
+    own = [r["steps_per_s"] for r in result["ceiling"] if r["beta_nn"] and r["batch"] == episodes]
     # The checkpoints' share of a section (its PPO updates and generations), at the config's checkpoint settings:
     # every `ppo_every` updates, every generation (or none), and at the phase change and the section's end.
     section_s = ec.updates_per_section * result["ppo"]["update_s"] + ec.generations * result["es"]["in_process_s"]
@@ -281,6 +285,7 @@ def main(argv=None) -> int:
     units = ec.updates_per_section // c.ppo_every + (ec.generations if c.every == "generation" else 0) + 2
     result["ratios"] = {
         "es_over_ceiling_with_beta_nn": result["es"]["steps_per_s"] / best_nn,
+        "es_over_ceiling_with_beta_nn_at_its_batch": result["es"]["steps_per_s"] / own[0] if own else None,
         "es_over_ceiling_per_member_beta_nn": result["es"]["steps_per_s"] / result["ceiling_per_member"]["steps_per_s"],
         "es_over_raw_ceiling": result["es"]["steps_per_s"] / best_raw,
         "checkpoint_on_path_over_section": units * result["checkpoint"]["on_path_s"] / section_s,
@@ -294,6 +299,9 @@ def main(argv=None) -> int:
                       "tell": result["es"]["tell_compile_s"]})
     result["compile_s"] = compile_s
     r = result["ratios"]
+    if own:
+        print(f"  ES / ceiling(beta_NN, shared) at the generation's batch ({episodes} episodes) = "
+              f"{r['es_over_ceiling_with_beta_nn_at_its_batch']:.2f}")
     print(f"  ES / ceiling(beta_NN, shared) = {r['es_over_ceiling_with_beta_nn']:.2f}, ES / ceiling(beta_NN, per member) "
           f"= {r['es_over_ceiling_per_member_beta_nn']:.2f}; checkpoints {100 * r['checkpoint_on_path_over_section']:.2f} % "
           f"of a section on the loop's path ({100 * r['checkpoint_write_over_section']:.2f} % to write); "
