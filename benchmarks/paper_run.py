@@ -66,7 +66,9 @@ sys.exit(main(sys.argv[1:]))
 
 
 def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path, log: Path | None = None) -> dict:
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir)
+    # The cache a user gets (evoctl's default, under XDG_CACHE_HOME), fresh or as the previous run left it.
+    env = dict(os.environ, XDG_CACHE_HOME=cache_dir)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     if log is not None:
         env["JAX_LOG_COMPILES"] = "1"
     entry = ["-c", _LOGGED_MAIN] if log is not None else ["-m", "evoctl"]

@@ -76,6 +76,7 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
     assert use_compilation_cache({"EVOCTL_COMPILATION_CACHE": "off"}, fresh) is None and fresh.updates == []
     path = use_compilation_cache({"XDG_CACHE_HOME": str(tmp_path)}, fresh)
     assert path == str(tmp_path / "evoctl" / "jax") and ("jax_compilation_cache_dir", path) in fresh.updates
+    assert ("jax_persistent_cache_min_compile_time_secs", 0.0) in fresh.updates  # small compiles are kept too
 
 
 def test_missing_and_empty_config_files(tmp_path, capsys):
