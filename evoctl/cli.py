@@ -194,22 +194,26 @@ def use_compilation_cache(environ=os.environ, config=None) -> str | None:
     """Turn on JAX's persistent compilation cache for the CLI, so a second run of a config skips compiling (45 s of
     a 2 min 18 s paper-budget run on an H100, benchmarks/results/NOTES.md). A cache already configured (e.g. by
     JAX_COMPILATION_CACHE_DIR) is kept; EVOCTL_COMPILATION_CACHE=off leaves it off; else
-    $XDG_CACHE_HOME/evoctl/jax (~/.cache/evoctl/jax), where every compile is kept, the small ones too (JAX keeps only
-    those over 1 s: the 24 small programs a process compiles took 1.28 s of a warm paper run on an H200, and 0.5 s
-    of the tiny config's 5.7 s warm run on 2 CPU cores). Ray workers inherit it (service.workers.actor_env).
-    `config` is jax.config unless a test passes a stand-in."""
+    $XDG_CACHE_HOME/evoctl/jax (~/.cache/evoctl/jax). Either way every compile is kept, the small ones too, unless
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise (JAX keeps only those over 1 s: the 24 small programs a
+    process compiles took 1.28 s of a warm paper run on an H200, and 0.5 s of the tiny config's 5.7 s warm run on 2
+    CPU cores). Ray workers inherit both (service.workers.actor_env). `config` is jax.config unless a test passes a
+    stand-in."""
     if config is None:
         import jax
 
         config = jax.config
-    if config.jax_compilation_cache_dir:
-        return config.jax_compilation_cache_dir
-    if environ.get("EVOCTL_COMPILATION_CACHE", "").lower() in ("off", "0", "false", "no"):
-        return None
-    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.path.join(base, "evoctl", "jax")
-    config.update("jax_compilation_cache_dir", path)
-    config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    path = config.jax_compilation_cache_dir
+    if not path:
+        if environ.get("EVOCTL_COMPILATION_CACHE", "").lower() in ("off", "0", "false", "no"):
+            return None
+        base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = os.path.join(base, "evoctl", "jax")
+        config.update("jax_compilation_cache_dir", path)
+    # JAX's default, untouched (a test session, or a user, may have chosen another minimum).
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in environ and \
+            config.jax_persistent_cache_min_compile_time_secs == 1.0:
+        config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
 

@@ -65,6 +65,7 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
 
     class FreshConfig:  # a process where nothing configured a cache
         jax_compilation_cache_dir = None
+        jax_persistent_cache_min_compile_time_secs = 1.0  # JAX's default
 
         def __init__(self):
             self.updates = []
@@ -76,7 +77,14 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
     assert use_compilation_cache({"EVOCTL_COMPILATION_CACHE": "off"}, fresh) is None and fresh.updates == []
     path = use_compilation_cache({"XDG_CACHE_HOME": str(tmp_path)}, fresh)
     assert path == str(tmp_path / "evoctl" / "jax") and ("jax_compilation_cache_dir", path) in fresh.updates
-    assert ("jax_persistent_cache_min_compile_time_secs", 0.0) in fresh.updates  # small compiles are kept too
+    keep_all = ("jax_persistent_cache_min_compile_time_secs", 0.0)
+    assert keep_all in fresh.updates  # small compiles are kept too
+    moved = FreshConfig()
+    moved.jax_compilation_cache_dir = str(tmp_path / "shared")  # JAX_COMPILATION_CACHE_DIR: the same minimum
+    assert use_compilation_cache({}, moved) == moved.jax_compilation_cache_dir and moved.updates == [keep_all]
+    chosen = FreshConfig()  # the user's own minimum is kept
+    use_compilation_cache({"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1", "XDG_CACHE_HOME": str(tmp_path)}, chosen)
+    assert keep_all not in chosen.updates
 
 
 def test_missing_and_empty_config_files(tmp_path, capsys):
