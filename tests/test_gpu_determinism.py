@@ -7,6 +7,7 @@ fails needs that flag for exact resumes on a GPU."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +18,8 @@ from scatter_order import scatter_adds
 from evoctl.config import load_config
 from evoctl.envs import REGISTRY
 from evoctl.learn.evocontrol import _from_config_json
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
 
 
 def test_the_check_tells_order_dependent_scatter_adds_from_safe_ones():
@@ -40,7 +43,7 @@ def test_the_check_tells_order_dependent_scatter_adds_from_safe_ones():
 
 @pytest.mark.parametrize("env", sorted(REGISTRY))
 def test_no_unit_of_a_run_sums_in_an_order_a_gpu_could_change(env):
-    cfg = load_config("configs/tiny.yaml", [f"env={env}"])
+    cfg = load_config(TINY, [f"env={env}"])
     ec = _from_config_json(json.dumps(cfg.model_dump(mode="json")))
     state = ec.state_shapes()
     es = jax.eval_shape(ec._es_arrays, state)
