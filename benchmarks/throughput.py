@@ -82,12 +82,14 @@ def physics_loop(ec: EvoControl, with_nn: bool, steps: int, per_member: bool = F
     def run(states, flat):
         params = beta.unravel(flat)  # once, outside the step loop, as the bi-level rollout does
 
+        zeros = jnp.zeros(env.action_size)
+
         def body(s, _):
             if with_nn:
                 obs = jnp.concatenate([s.obs, jnp.zeros(beta.input_size - s.obs.shape[-1])])
-                u = beta.command(params, obs, jnp.zeros(1), jnp.zeros(1))
+                u = beta.command(params, obs, zeros, zeros)
             else:
-                u = jnp.zeros(1)
+                u = zeros
             return env.step(s, u), None
 
         return jax.vmap(lambda s: jax.lax.scan(body, s, None, length=steps)[0])(states)
@@ -145,7 +147,7 @@ def bilevel_rates(ec: EvoControl, episodes: int) -> list[dict]:
             beta = bl_.no_beta()
         else:
             bl_ = bl
-        fn = jax.jit(jax.vmap(lambda k, b: bl_.episode_return(k, policy, jnp.zeros(1), b), in_axes=(0, None)))
+        fn = jax.jit(jax.vmap(lambda k, b: bl_.episode_return(k, policy, jnp.zeros(bl.env.action_size), b), in_axes=(0, None)))
         first, best = timed(fn, keys, beta)
         rate = episodes * bl.episode_steps / best
         rows.append({"controller": name, "episodes": episodes, "steps_per_s": rate, "compile_s": first - best})

@@ -63,9 +63,9 @@ def _service_args(p: argparse.ArgumentParser) -> None:
 
 # --- commands ---------------------------------------------------------------------------------------------------
 def cmd_envs(args) -> int:
-    from evoctl.envs import REGISTRY
+    from evoctl.envs import ENV_NAMES, build_env
 
-    rows = [cls().describe() for cls in REGISTRY.values()]
+    rows = [build_env(name).describe() for name in ENV_NAMES]
     if args.json:
         print(json.dumps(rows))
     else:

@@ -23,6 +23,21 @@ METHODS = (
     "torque_lf",
     "random",
 )
+# evoctl's reachers (appendices E.2-E.3) and brax's suite (Table 3, appendix E.1); evoctl.envs builds them.
+ENVS = (
+    "reacher1d",
+    "safety_reacher",
+    "ant",
+    "halfcheetah",
+    "hopper",
+    "humanoid",
+    "humanoidstandup",
+    "inverted_pendulum",
+    "inverted_double_pendulum",
+    "pusher",
+    "reacher",
+    "walker2d",
+)
 VARIANTS = ("full_state", "residual_state", "target_proprio", "target", "learned_gains", "delta_position")
 
 
@@ -123,7 +138,7 @@ class EvalConfig(_Strict):
 
 
 class Config(_Strict):
-    env: Literal["reacher1d", "safety_reacher"] = "reacher1d"
+    env: Literal[ENVS] = "reacher1d"  # type: ignore[valid-type]
     method: Literal[METHODS] = "evocontrol"  # type: ignore[valid-type]
     variant: Literal[VARIANTS] = "full_state"  # type: ignore[valid-type]
     seed: int = 0

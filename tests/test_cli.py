@@ -42,6 +42,15 @@ def test_bad_config_values_exit_2_with_one_line(tmp_path, capsys, args, field):
     assert not run_dir.exists(), "a rejected config must not leave a run directory behind"
 
 
+def test_an_unknown_env_is_refused_with_the_known_names(tmp_path, capsys):
+    from evoctl.config import ENVS
+
+    assert main(["train", TINY, "--run-dir", str(tmp_path / "run"), "--set", "env=antt"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("env: unknown value 'antt'")
+    assert all(f"'{name}'" in err for name in ENVS), err
+
+
 def test_unreachable_cluster_exits_1_and_leaves_no_run_dir(tmp_path, capsys):
     import socket
 

@@ -211,6 +211,12 @@ def test_envs_cli_json():
     assert rows["reacher1d"]["observation_size"] == 4 and rows["reacher1d"]["action_size"] == 1
     assert rows["safety_reacher"]["observation_size"] == 5
     assert rows["reacher1d"]["dt"] == pytest.approx(0.002) and rows["reacher1d"]["episode_steps"] == 1000
+    from evoctl.config import ENVS
+
+    assert list(rows) == list(ENVS)  # every env, the Brax suite's too
+    assert (rows["ant"]["observation_size"], rows["ant"]["action_size"], rows["ant"]["joints"]) == (27, 8, 8)
+    assert (rows["humanoid"]["observation_size"], rows["humanoid"]["joints"]) == (244, 17)
+    assert all(r["dt"] == pytest.approx(0.002) and r["episode_steps"] == 1000 for r in rows.values())
 
 
 def test_safety_reacher_limit_impact_agrees_with_native_mujoco():

@@ -16,7 +16,7 @@ import pytest
 from scatter_order import scatter_adds
 
 from evoctl.config import load_config
-from evoctl.envs import REGISTRY
+from evoctl.envs import ENV_NAMES
 from evoctl.learn.evocontrol import _from_config_json
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
@@ -41,7 +41,7 @@ def test_the_check_tells_order_dependent_scatter_adds_from_safe_ones():
     assert [r.max_updates for r in scatter_adds(windowed, jnp.zeros(4))] == [3]
 
 
-@pytest.mark.parametrize("env", sorted(REGISTRY))
+@pytest.mark.parametrize("env", ENV_NAMES)
 def test_no_unit_of_a_run_sums_in_an_order_a_gpu_could_change(env):
     cfg = load_config(TINY, [f"env={env}"])
     ec = _from_config_json(json.dumps(cfg.model_dump(mode="json")))

@@ -8,6 +8,12 @@ high-level steps: the episode has ceil(1000 / 16) = 63 high-level steps and the 
 low-level steps that remain. Steps past the end earn no reward (and in PPO's view the physics state is held), so
 an episode's return is the sum of exactly `episode_steps` low-level rewards, and every rollout has one fixed shape.
 
+Termination. An env that terminates (brax's `State.done`: a walker falls, a pendulum tips over) ends the episode
+at the low-level step where `done` is first set: that step's reward counts, and every step after it is treated as
+a step past the episode's end (no reward; held state), also inside the G-step window it happened in. The step
+counter jumps to `episode_steps` there, so one mask serves the 1000-step cap and termination alike. The high-level
+step that contains the termination earns the rewards up to it, and PPO sees it as terminated (no bootstrap).
+
 Two views of the same `high_level_step`:
 - `episode_return` / `episode_trace`: one whole episode as one `lax.scan` (evaluation and ES fitness); it vmaps
   over environments and over a population of beta_NN parameter vectors.
@@ -43,7 +49,7 @@ class Carry:
 
     env_state: object  # brax State
     memory: pd.PDMemory
-    t: jax.Array  # low-level steps taken in this episode (int32)
+    t: jax.Array  # low-level steps taken in this episode (int32); episode_steps once the env has terminated
 
 
 @dataclass(frozen=True)
@@ -108,7 +114,9 @@ class BiLevel:
                 keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)
                 new_state, new_mem = keep(new_state, state), keep(new_mem, mem)
             reward = jnp.where(active, new_state.reward, 0.0)
-            nxt = Carry(new_state, new_mem, c.t + active.astype(jnp.int32))
+            terminated = active & (new_state.done > 0)
+            t = jnp.where(terminated, self.episode_steps, c.t + active.astype(jnp.int32))
+            nxt = Carry(new_state, new_mem, t)
             trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active} if record else None
             return nxt, (reward, trace)
 
@@ -153,7 +161,7 @@ class HLState:
     carry: Carry
     obs: jax.Array
     reward: jax.Array
-    terminated: jax.Array  # never true for these tasks; kept so GAE treats truncation and termination apart
+    terminated: jax.Array  # the env terminated in this step (GAE does not bootstrap through it)
     truncated: jax.Array
     final_obs: jax.Array  # the observation the step reached, before any auto-reset (bootstraps the value)
     episode_return: jax.Array  # running undiscounted return of the current episode
@@ -196,18 +204,21 @@ class HighLevelEnv:
         """One high-level step; where it ends the episode, the env goes on from `start` (`BiLevel.init` of this
         step's entry of `episode_keys`)."""
         carry, reward, _ = self.bilevel.high_level_step(state.carry, action, beta)
-        truncated = carry.t >= self.bilevel.episode_steps
+        ended = carry.t >= self.bilevel.episode_steps
+        # The held state is the terminal one when the env terminated: its `done` is still set.
+        terminated = ended & (carry.env_state.done > 0)
+        truncated = ended & ~terminated
         key, _ = jax.random.split(state.key)  # the chain `episode_keys` follows
-        next_carry = jax.tree_util.tree_map(lambda a, b: jnp.where(truncated, a, b), start, carry)
+        next_carry = jax.tree_util.tree_map(lambda a, b: jnp.where(ended, a, b), start, carry)
         ep_return = state.episode_return + reward
         return HLState(
             carry=next_carry,
             obs=next_carry.env_state.obs,
             reward=reward,
-            terminated=jnp.zeros((), bool),
+            terminated=terminated,
             truncated=truncated,
             final_obs=carry.env_state.obs,
-            episode_return=jnp.where(truncated, 0.0, ep_return),
-            returned_episode_return=jnp.where(truncated, ep_return, state.returned_episode_return),
+            episode_return=jnp.where(ended, 0.0, ep_return),
+            returned_episode_return=jnp.where(ended, ep_return, state.returned_episode_return),
             key=key,
         )

@@ -1,21 +1,30 @@
-"""MJX environments behind brax's PipelineEnv, and their registry."""
+"""MJX environments behind brax's PipelineEnv, and their registry: evoctl's reachers and brax's suite (Table 3)."""
 
 from __future__ import annotations
 
 from evoctl.envs.base import ControlEnv, JointSpec
+from evoctl.envs.brax_suite import SUITE, BraxSuiteEnv
 from evoctl.envs.reacher import Reacher1D, SafetyReacher
 
-REGISTRY: dict[str, type[ControlEnv]] = {cls.name: cls for cls in (Reacher1D, SafetyReacher)}
+ENV_NAMES = (Reacher1D.name, SafetyReacher.name, *SUITE)  # the order of evoctl.config.ENVS
+
+
+def build_env(name: str, episode_steps: int = 1000, timestep: float = 0.002, options=None) -> ControlEnv:
+    """The env `name` with `episode_steps` low-level steps of `timestep` seconds; `options`: the config's
+    `env_options` (only the reachers read them)."""
+    if name == Reacher1D.name:
+        return Reacher1D(episode_steps, timestep, fixed_goal=bool(options and options.fixed_goal))
+    if name == SafetyReacher.name:
+        prob = options.obstacle_prob if options is not None else 0.25
+        return SafetyReacher(episode_steps, timestep, obstacle_prob=prob)
+    if name in SUITE:
+        return BraxSuiteEnv(name, episode_steps, timestep)
+    raise KeyError(f"unknown env {name!r}; known: {', '.join(ENV_NAMES)}")
 
 
 def make_env(cfg) -> ControlEnv:
     """Build the environment a resolved `Config` names."""
-    dt = 1.0 / cfg.control.hz
-    if cfg.env == "reacher1d":
-        return Reacher1D(cfg.control.episode_steps, dt, fixed_goal=cfg.env_options.fixed_goal)
-    if cfg.env == "safety_reacher":
-        return SafetyReacher(cfg.control.episode_steps, dt, obstacle_prob=cfg.env_options.obstacle_prob)
-    raise KeyError(cfg.env)
+    return build_env(cfg.env, cfg.control.episode_steps, 1.0 / cfg.control.hz, cfg.env_options)
 
 
-__all__ = ["REGISTRY", "ControlEnv", "JointSpec", "make_env"]
+__all__ = ["ENV_NAMES", "SUITE", "BraxSuiteEnv", "ControlEnv", "JointSpec", "build_env", "make_env"]

@@ -8,6 +8,7 @@ physics by one timestep. There is no termination here: episodes are truncated by
 
 from __future__ import annotations
 
+import contextlib
 import re
 from dataclasses import dataclass
 from importlib import resources
@@ -83,18 +84,25 @@ class _JnpWithoutCopy:
     array = staticmethod(jnp.asarray)
 
 
-def brax_system(model: mujoco.MjModel):
-    """brax's `mjcf.load_model`. It ends with `jax.tree.map(jnp.array, sys)`, and `jnp.array` of a leaf that is
-    already a jax.Array (all of MJX's model) compiles a copy program for each distinct shape and dtype: 46 compiles
-    in every process that builds an environment, 1.7 s of an H200 host's start (0.7 s on a 2-core CPU).
-    `jnp.asarray` gives the same arrays (values, dtypes, weak types) without copying; jp.array is mjcf's only use of
-    jax.numpy."""
+@contextlib.contextmanager
+def loading_without_copies():
+    """brax's `mjcf.load_model` ends with `jax.tree.map(jnp.array, sys)`, and `jnp.array` of a leaf that is already a
+    jax.Array (all of MJX's model) compiles a copy program for each distinct shape and dtype: 46 compiles in every
+    process that builds an environment, 1.7 s of an H200 host's start (0.7 s on a 2-core CPU). Inside this context
+    it uses `jnp.asarray`, which gives the same arrays (values, dtypes, weak types) without copying; jp.array is
+    mjcf's only use of jax.numpy."""
     real = mjcf.jp
     mjcf.jp = _JnpWithoutCopy
     try:
-        return mjcf.load_model(model)
+        yield
     finally:
         mjcf.jp = real
+
+
+def brax_system(model: mujoco.MjModel):
+    """brax's `mjcf.load_model`, without its copies (`loading_without_copies`)."""
+    with loading_without_copies():
+        return mjcf.load_model(model)
 
 
 class ControlEnv(PipelineEnv):
