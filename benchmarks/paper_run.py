@@ -107,6 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("--keep-runs", default=None, help="put the run directories here (default: a temporary one)")
     ap.add_argument("--log-compiles", action="store_true", help="keep each run's output, with JAX's compile log")
+    ap.add_argument("--name", default="paper_run", help="the result files' stem, e.g. paper_run-ant")
     args = ap.parse_args(argv)
     import jax
 
@@ -120,14 +121,14 @@ def main(argv=None) -> int:
             if kind == "cold" and i > 0:
                 cache = str(Path(tmp) / f"jax-cache-{i}")
             name = kind if kind not in args.runs[:i] else f"{kind}-{i}"  # a second cold run keeps the first's log
-            log = Path(args.out) / f"paper_run-{result['device']}-{name}.log" if args.log_compiles else None
+            log = Path(args.out) / f"{args.name}-{result['device']}-{name}.log" if args.log_compiles else None
             r = {"cache": kind, **one_run(args.config, args.overrides, cache, runs / f"run-{i}-{kind}", log)}
             result["runs"].append(r)
             print(f"{kind} cache: {r['total_s']:.1f} s = {r['before_loop_s']:.1f} before the loop + {r['loop_s']:.1f} "
                   f"loop + {r['after_loop_s']:.1f} after; first PPO {r['first_ppo_s']:.1f} s, first ES "
                   f"{r['first_es_s'] or 0:.1f} s; steady PPO {r['ppo_median_s'] or 0:.3f} s x {r['ppo_count']}, "
                   f"ES {r['es_median_s'] or 0:.3f} s x {r['es_count']}", flush=True)
-            write_result(args.out, "paper_run", result)
+            write_result(args.out, args.name, result)
     return 0
 
 

@@ -129,7 +129,7 @@ def test_reward_has_no_action_term(name, suite_envs):
     if spec.control_metric is None:
         assert float(mine.reward) == float(default.reward)
         return
-    penalty = float(default.metrics[spec.control_metric])
+    penalty = spec.control_weight * float(default.metrics[spec.control_metric])
     assert penalty < -1e-3, "brax's action penalty should be non-zero for this action"
     np.testing.assert_allclose(float(mine.reward), float(default.reward) - penalty, rtol=1e-5, atol=1e-5)
     if spec.reward is None:  # the weight is a constructor argument: brax reports a zero penalty

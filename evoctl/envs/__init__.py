@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from evoctl.envs import ordered_sums
 from evoctl.envs.base import ControlEnv, JointSpec
 from evoctl.envs.brax_suite import SUITE, BraxSuiteEnv
 from evoctl.envs.reacher import Reacher1D, SafetyReacher
+
+ordered_sums.install()  # before anything traces MJX: GPU runs of every env are the same bits each time
 
 ENV_NAMES = (Reacher1D.name, SafetyReacher.name, *SUITE)  # the order of evoctl.config.ENVS
 

@@ -17,8 +17,10 @@ is the paper's "normalised torque" gain in both kinds and the Kd rule sees the t
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -43,6 +45,7 @@ class SuiteSpec:
     # The reward from brax's metrics where the penalty is hard-coded; None: brax's reward (its weight is zero).
     reward: Callable[[dict], jax.Array] | None = None
     control_metric: str | None = None  # the metric brax reports the action penalty in (the tests check it)
+    control_weight: float = 1.0  # brax's reward holds control_weight x that metric
 
 
 NO_CTRL_COST = (("ctrl_cost_weight", 0.0),)
@@ -63,7 +66,8 @@ SUITE: dict[str, SuiteSpec] = {s.name: s for s in (
               "10 while the tip is above y = 1, - 0.01 x_tip^2 - (y_tip - 2)^2 - 1e-3 w1^2 - 5e-3 w2^2 "
               "(no action term in brax)"),
     SuiteSpec("pusher", 23, True, "- |object - goal| - 0.5 |object - fingertip|",
-              reward=lambda m: m["reward_dist"] + 0.5 * m["reward_near"], control_metric="reward_ctrl"),
+              reward=lambda m: m["reward_dist"] + 0.5 * m["reward_near"], control_metric="reward_ctrl",
+              control_weight=0.1),
     SuiteSpec("reacher", 11, False, "- |fingertip - target|",
               reward=lambda m: m["reward_dist"], control_metric="reward_ctrl"),
     SuiteSpec("walker2d", 17, False, "forward velocity of the torso + 1 (healthy)", NO_CTRL_COST,
@@ -74,12 +78,24 @@ SUITE: dict[str, SuiteSpec] = {s.name: s for s in (
 def build_brax_env(name: str, timestep: float, **kwargs) -> brax_envs.PipelineEnv:
     """brax's env `name` (MJX backend, one physics step a step) at `timestep`: the MJX model's and the MuJoCo model's
     option both, so native MuJoCo and `describe` see what MJX runs."""
-    with loading_without_copies():
+    with loading_without_copies(), mujoco_warnings_as_python_warnings():
         env = brax_envs.get_environment(name, backend="mjx", n_frames=1, **kwargs)
     mj_model = mirror_options(env.sys)
     mj_model.opt.timestep = timestep
     env.sys = env.sys.tree_replace({"opt.timestep": timestep}).replace(mj_model=mj_model)
     return env
+
+
+@contextlib.contextmanager
+def mujoco_warnings_as_python_warnings():
+    """MuJoCo's compiler warnings as Python warnings, not lines on stderr and a MUJOCO_LOG.TXT in the working
+    directory (brax's halfcheetah.xml uses the deprecated `settotalmass`; MuJoCo compiles it as before)."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda msg: warnings.warn(f"MuJoCo: {msg.strip()}", DeprecationWarning, stacklevel=2))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def mirror_options(sys) -> mujoco.MjModel:
