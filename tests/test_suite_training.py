@@ -1,0 +1,89 @@
+"""A whole (tiny) EvoControl run on a Brax suite env with termination (InvertedPendulum, the cheapest to compile):
+killed and resumed it is the same bits as uninterrupted, and Ray workers give the in-process bits."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+
+from evoctl.config import load_config
+from evoctl.io.metrics import read_metrics
+from evoctl.learn.evocontrol import EvoControl
+from evoctl.service.driver import RayService
+from evoctl.service.learner import RemoteLearner
+from evoctl.service.workers import ESWorkerPool
+from evoctl.training import Run
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "configs" / "tiny.yaml"
+OVERRIDES = ["env=inverted_pendulum", "control.episode_steps=200"]
+READY_S = 300
+
+pytestmark = pytest.mark.timeout(900)
+
+
+def leaves(state) -> list[np.ndarray]:
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+
+
+def assert_same_bits(a, b) -> None:
+    la, lb = leaves(a), leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+class Kill(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(TINY, OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def reference(cfg):
+    ec = EvoControl.from_config(cfg)
+    state = ec.run()
+    return state
+
+
+def test_kill_and_resume_equals_uninterrupted(cfg, reference, tmp_path):
+    run = Run.create(tmp_path / "run", cfg)
+    count = {"n": 0}
+
+    def progress(info):
+        count["n"] += 1
+        if count["n"] == 5:  # inside the second section's PPO phase: PPO and ES state both in flight
+            raise Kill
+
+    with pytest.raises(Kill):
+        run.train(progress=progress)
+    resumed, state, warnings = Run.open(tmp_path / "run")
+    assert state is not None and not warnings
+    assert_same_bits(reference, resumed.train(state))
+    # The pendulum does fall in this run, so it exercises termination: PPO's episodes (1 a step) end before the cap.
+    returns = [r["value"] for r in read_metrics(run.dir, "ppo", "returned_episode_return")]
+    assert returns and 0 < min(returns) < 200
+
+
+def test_ray_workers_give_the_in_process_bits(cfg, reference, tmp_path):
+    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
+    try:
+        pool = ESWorkerPool(cfg, workers=2)
+        learner = RemoteLearner(cfg, gpu=False)
+        try:
+            assert pool.wait_ready(2, READY_S) == 2
+            final = RayService(pool, learner).train(Run.create(tmp_path / "ray", cfg))
+        finally:
+            pool.close()
+            learner.close()
+        assert_same_bits(reference, final)
+    finally:
+        ray.shutdown()
