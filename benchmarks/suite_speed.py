@@ -7,6 +7,8 @@ generation), compiled once and timed after a warm-up call:
   raw          vmapped env.step with zero torque at the generation's batch (512 x 16 episodes)
   raw+beta_NN  the same with each member's own beta_NN evaluated every step (the ceiling an ES generation can reach)
   es           one whole ES generation (512 x 16 x 1000 low-level steps; the bi-level rollout, rho and the PD law)
+  ppo          one PPO update (1024 envs x 10 high-level steps), and from it and `es` the whole run's estimated time
+               (7 x 8 generations + 8 x 12 updates, compiles excluded)
 The ceilings scan `--steps` steps (the rate per step does not depend on the episode's length). Writes
 OUT/suite_speed-<device>.json after each env, so a partial run keeps what it measured.
 """
@@ -20,7 +22,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from throughput import device_name, physics_loop, reset_states, timed, write_result
+from throughput import device_name, physics_loop, ppo_rate, reset_states, timed, write_result
 
 from evoctl.config import load_config
 from evoctl.envs import SUITE
@@ -63,12 +65,18 @@ def measure(env: str, overrides: list[str], steps: int) -> dict:
         best = min(best, time.perf_counter() - t)
     gen_steps = episodes * ec.bilevel.episode_steps
     row["es"] = {"generation_s": best, "steps_per_s": gen_steps / best, "compile_s": first - best}
+    # The whole paper-budget run, estimated from its units (benchmarks/paper_run.py measures one end to end).
+    row["ppo"] = ppo_rate(ec, state)
+    n_ppo = ec.sections * ec.updates_per_section
+    n_es = sum(ec._evolves(k) for k in range(ec.sections)) * ec.generations
+    row["estimated_run_s"] = n_ppo * row["ppo"]["update_s"] + n_es * row["es"]["generation_s"]
     row["es_over_raw"] = row["es"]["steps_per_s"] / row["raw"]["steps_per_s"]
     row["es_over_raw_beta_nn"] = row["es"]["steps_per_s"] / row["raw_beta_nn"]["steps_per_s"]
     row["wall_s"] = time.perf_counter() - t0
     print(f"{env:>26}: raw {row['raw']['steps_per_s'] / 1e6:6.2f}M  raw+beta_NN {row['raw_beta_nn']['steps_per_s'] / 1e6:6.2f}M"
           f"  ES {row['es']['steps_per_s'] / 1e6:6.2f}M steps/s ({best:.2f} s a generation)  ES/ceiling "
-          f"{row['es_over_raw_beta_nn']:.2f}  [{row['wall_s']:.0f} s incl. compiles]", flush=True)
+          f"{row['es_over_raw_beta_nn']:.2f}; PPO update {row['ppo']['update_s']:.3f} s; estimated run "
+          f"{row['estimated_run_s']:.0f} s  [{row['wall_s']:.0f} s incl. compiles]", flush=True)
     return row
 
 

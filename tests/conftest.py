@@ -8,6 +8,7 @@ import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+import evoctl  # noqa: E402,F401  (its XLA flags, set before JAX's backend starts)
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -47,7 +47,7 @@ def test_an_unknown_env_is_refused_with_the_known_names(tmp_path, capsys):
 
     assert main(["train", TINY, "--run-dir", str(tmp_path / "run"), "--set", "env=antt"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("env: unknown value 'antt'")
+    assert len(err.splitlines()) == 1 and "env: unknown value 'antt'" in err
     assert all(f"'{name}'" in err for name in ENVS), err
 
 

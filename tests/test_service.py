@@ -161,7 +161,8 @@ def test_workers_flag_and_actor_env(monkeypatch):
 
 
 def test_evoctl_leaves_xla_flags_as_the_user_set_them():
-    """No GPU flag is added behind the user's back (tests/test_gpu_determinism.py says why none is needed)."""
+    """No GPU flag is added behind the user's back (tests/test_gpu_determinism.py says why none is needed); the one
+    CPU flag evoctl adds (no CPU fusion emitters: evoctl/__init__.py) gives way to the user's own setting."""
     show = "import evoctl, os; print(os.environ.get('XLA_FLAGS', '<unset>'))"
 
     def flags(xla_flags):
@@ -171,8 +172,10 @@ def test_evoctl_leaves_xla_flags_as_the_user_set_them():
         return subprocess.run([sys.executable, "-c", show], env=env, capture_output=True, text=True,
                               check=True).stdout.split()
 
-    assert flags(None) == ["<unset>"]
-    assert flags("--xla_gpu_deterministic_ops=true") == ["--xla_gpu_deterministic_ops=true"]
+    off = "--xla_cpu_use_fusion_emitters=false"
+    assert flags(None) == [off]
+    assert flags("--xla_gpu_deterministic_ops=true") == ["--xla_gpu_deterministic_ops=true", off]
+    assert flags("--xla_cpu_use_fusion_emitters=true") == ["--xla_cpu_use_fusion_emitters=true"]
 
 
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):

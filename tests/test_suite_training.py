@@ -74,7 +74,7 @@ def test_kill_and_resume_equals_uninterrupted(cfg, reference, tmp_path):
 
 
 def test_ray_workers_give_the_in_process_bits(cfg, reference, tmp_path):
-    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False)  # never a cluster beside it
     try:
         pool = ESWorkerPool(cfg, workers=2)
         learner = RemoteLearner(cfg, gpu=False)
