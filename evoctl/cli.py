@@ -129,6 +129,9 @@ def cmd_train(args) -> int:
     run_dir = args.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}" +
                                           (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + f"-s{cfg.seed}")
     Run.check_new(run_dir)  # before any cluster is started
+    from evoctl.learn.evocontrol import EvoControl
+
+    EvoControl.from_config(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
 
     def create():
         run = Run.create(run_dir, cfg)

@@ -29,6 +29,7 @@ TINY = "configs/tiny.yaml"
         (["--set", "control.G=0"], "control.G"),
         (["--set", "control.kp=-1"], "control.kp"),
         (["--set", "control.kd=[-0.1]"], "control.kd"),
+        (["--set", "env=ant", "--set", "control.kp=[1, 2]"], "control.kp"),  # Ant has 8 actuated joints
         (["--set", "es.pop_size=7"], "es.pop_size"),
         (["--set", "nonsense"], "nonsense"),
     ],

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from evoctl.config import ConfigError
 from evoctl.envs.base import JointSpec
 
 LAWS = ("position", "delta", "velocity", "int_velocity", "torque")
@@ -47,15 +48,22 @@ def derive_kd(joints: JointSpec, kp: np.ndarray, damping_ratio: float) -> np.nda
     return 2.0 * damping_ratio * np.sqrt(g * kp * joints.inertia) / g
 
 
+def _per_joint(name: str, value, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim > 1 or arr.size not in (1, n):
+        raise ConfigError(f"control.{name}: {arr.size} values for {n} actuated joints (give one, or {n})")
+    return np.broadcast_to(arr.reshape(-1), (n,)).copy()
+
+
 def make_gains(joints: JointSpec, kp, kd=None, damping_ratio: float = 1.0) -> Gains:
     n = joints.n
-    kp_arr = np.broadcast_to(np.asarray(kp, dtype=np.float64), (n,)).copy()
+    kp_arr = _per_joint("kp", kp, n)
     if not np.all(np.isfinite(kp_arr) & (kp_arr >= 0)):
         raise ValueError("kp must be finite and non-negative")
     if kd is None:
         kd_arr = derive_kd(joints, kp_arr, damping_ratio)
     else:
-        kd_arr = np.broadcast_to(np.asarray(kd, dtype=np.float64), (n,)).copy()
+        kd_arr = _per_joint("kd", kd, n)
     if not np.all(np.isfinite(kd_arr) & (kd_arr >= 0)):
         raise ValueError("kd must be finite and non-negative")
     return Gains(kp_arr.astype(np.float32), kd_arr.astype(np.float32))

@@ -206,7 +206,10 @@ def _peek(run_dir: Path):
         return None, None
 
 
-def _goal_angle(env, obs0: np.ndarray) -> float:
+def _goal_angle(env, obs0: np.ndarray) -> float | None:
+    """The reachers' goal angle (plotted beside q); None for an env without one goal angle (the Brax suite)."""
+    if env.name not in ("reacher1d", "safety_reacher"):
+        return None
     goal = getattr(env, "goal", None)
     if isinstance(goal, (int, float)):
         return float(goal)  # safety_reacher: pi / 2
@@ -567,7 +570,7 @@ def plot_state_visitation(t: dict, path: Path) -> Path:
         q = q.reshape(q.shape[0], -1)
         for j in range(q.shape[1]):
             ax.hist(q[:, j], bins=bins, alpha=0.8, label=f"q{j}" if q.shape[1] > 1 else None)
-        for goal in sorted(set(round(x, 6) for x in goals))[:5]:
+        for goal in sorted(set(round(x, 6) for x in goals if x is not None))[:5]:
             ax.axvline(goal, color="red", lw=1, alpha=0.7)
         ax.set_title(f"{g.label}\n{len(goals)} episode(s), {q.shape[0]} steps", fontsize=8)
         ax.set_xlabel("joint angle q (rad)", fontsize=8)
@@ -589,12 +592,16 @@ def plot_trajectory(g: Group, run: RunEval, ref: dict, path: Path, kp_label: str
     ret = float(r.sum())
     fig = _figure(9, 7)
     ax1, ax2, ax3 = (fig.add_subplot(3, 1, i + 1) for i in range(3))
+    joint_color = (lambda j: "C0") if q.shape[1] == 1 else (lambda j: f"C{j % 10}")  # one colour a joint
+    target_color = (lambda j: "C1") if q.shape[1] == 1 else joint_color
     for j in range(q.shape[1]):
-        ax1.plot(t, q[:, j], color="C0", label="q (joint angle)" if j == 0 else None)
-    ax1.axhline(tr["goal"], color="red", lw=1.5, label="goal")
+        ax1.plot(t, q[:, j], color=joint_color(j), label="q (joint angle)" if j == 0 else None)
+    if tr["goal"] is not None:
+        ax1.axhline(tr["goal"], color="red", lw=1.5, label="goal")
     if tr["law"] in POSITION_LAWS:
         for j in range(target.shape[1]):
-            ax1.step(t, target[:, j], where="post", color="C1", label="a_k (position target)" if j == 0 else None)
+            ax1.step(t, target[:, j], where="post", color=target_color(j), ls="-" if q.shape[1] == 1 else "--",
+                     label="a_k (position target)" + ("" if q.shape[1] == 1 else ", dashed") if j == 0 else None)
         ax1.set_ylabel("rad")
     else:
         unit = {"velocity": "velocity target (rad/s)", "int_velocity": "velocity target (rad/s)",
