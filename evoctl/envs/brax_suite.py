@@ -40,7 +40,6 @@ class SuiteSpec:
     name: str  # brax's registry name, also evoctl's
     observation_dim: int
     normalised_actions: bool  # brax's step rescales [-1, 1] to the ctrl range
-    reward_terms: str  # the reward without the action penalty, as docs/algorithm.md writes it
     brax_kwargs: tuple = ()  # constructor arguments, e.g. (("ctrl_cost_weight", 0.0),)
     # The reward from brax's metrics where the penalty is hard-coded; None: brax's reward (its weight is zero).
     reward: Callable[[dict], jax.Array] | None = None
@@ -50,28 +49,20 @@ class SuiteSpec:
 
 NO_CTRL_COST = (("ctrl_cost_weight", 0.0),)
 
+# The rewards that remain, and each env's termination, are listed in docs/algorithm.md.
 SUITE: dict[str, SuiteSpec] = {s.name: s for s in (
-    SuiteSpec("ant", 27, False, "forward velocity of the torso + 1 (healthy)", NO_CTRL_COST,
-              control_metric="reward_ctrl"),
-    SuiteSpec("halfcheetah", 17, False, "forward velocity of the torso", NO_CTRL_COST,
-              control_metric="reward_ctrl"),
-    SuiteSpec("hopper", 11, False, "forward velocity of the torso + 1 (healthy)", NO_CTRL_COST,
-              control_metric="reward_ctrl"),
-    SuiteSpec("humanoid", 244, True, "1.25 x forward velocity of the centre of mass + 5 (healthy)", NO_CTRL_COST,
+    SuiteSpec("ant", 27, False, NO_CTRL_COST, control_metric="reward_ctrl"),
+    SuiteSpec("halfcheetah", 17, False, NO_CTRL_COST, control_metric="reward_ctrl"),
+    SuiteSpec("hopper", 11, False, NO_CTRL_COST, control_metric="reward_ctrl"),
+    SuiteSpec("humanoid", 244, True, NO_CTRL_COST, control_metric="reward_quadctrl"),
+    SuiteSpec("humanoidstandup", 244, True, reward=lambda m: m["reward_linup"] + 1,
               control_metric="reward_quadctrl"),
-    SuiteSpec("humanoidstandup", 244, True, "height of the torso / dt + 1",
-              reward=lambda m: m["reward_linup"] + 1, control_metric="reward_quadctrl"),
-    SuiteSpec("inverted_pendulum", 4, True, "1 a step (no action term in brax)"),
-    SuiteSpec("inverted_double_pendulum", 8, False,
-              "10 while the tip is above y = 1, - 0.01 x_tip^2 - (y_tip - 2)^2 - 1e-3 w1^2 - 5e-3 w2^2 "
-              "(no action term in brax)"),
-    SuiteSpec("pusher", 23, True, "- |object - goal| - 0.5 |object - fingertip|",
-              reward=lambda m: m["reward_dist"] + 0.5 * m["reward_near"], control_metric="reward_ctrl",
-              control_weight=0.1),
-    SuiteSpec("reacher", 11, False, "- |fingertip - target|",
-              reward=lambda m: m["reward_dist"], control_metric="reward_ctrl"),
-    SuiteSpec("walker2d", 17, False, "forward velocity of the torso + 1 (healthy)", NO_CTRL_COST,
-              control_metric="reward_ctrl"),
+    SuiteSpec("inverted_pendulum", 4, True),  # no action term in brax
+    SuiteSpec("inverted_double_pendulum", 8, False),  # no action term in brax
+    SuiteSpec("pusher", 23, True, reward=lambda m: m["reward_dist"] + 0.5 * m["reward_near"],
+              control_metric="reward_ctrl", control_weight=0.1),
+    SuiteSpec("reacher", 11, False, reward=lambda m: m["reward_dist"], control_metric="reward_ctrl"),
+    SuiteSpec("walker2d", 17, False, NO_CTRL_COST, control_metric="reward_ctrl"),
 )}
 
 
