@@ -54,15 +54,7 @@ def measure(env: str, overrides: list[str], steps: int) -> dict:
 
     state = ec.init()
     es_state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
-    inputs = ec.es_inputs(es_state)
-    t = time.perf_counter()
-    ec.evaluate_slice(inputs, 0, e.pop_size)
-    first = time.perf_counter() - t
-    best = float("inf")
-    for _ in range(2):
-        t = time.perf_counter()
-        ec.evaluate_slice(inputs, 0, e.pop_size)
-        best = min(best, time.perf_counter() - t)
+    first, best = timed(lambda x: ec.evaluate_slice(x, 0, e.pop_size), ec.es_inputs(es_state), repeats=2)
     gen_steps = episodes * ec.bilevel.episode_steps
     row["es"] = {"generation_s": best, "steps_per_s": gen_steps / best, "compile_s": first - best}
     # The whole paper-budget run, estimated from its units (benchmarks/paper_run.py measures one end to end).
