@@ -93,7 +93,7 @@ def test_alpha_one_is_the_pd_rollout_bitwise_on_ant(suite_envs):
 @pytest.mark.parametrize("method,variant", [("evocontrol", v) for v in VARIANTS] +
                          [(m, "full_state") for m in METHODS if m != "evocontrol"])
 def test_every_method_on_every_env(env_name, method, variant, suite_envs):
-    """The whole matrix (130 compiles: about an hour on 2 CPU cores); CI runs the COMBOS above."""
+    """The whole matrix (130 compiles: 20 min on 2 CPU cores, `pytest -m slow`); CI runs the COMBOS above."""
     env = suite_envs[env_name]
     bl = build_bilevel(config(env_name, method, variant), env=env)
     tr = traces(bl, jnp.stack([jnp.full((env.action_size,), 0.3)]), beta_for(bl, 0.5))
