@@ -14,6 +14,7 @@ from suite_helpers import EPISODE, config, traces
 from evoctl.control.bilevel import HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.envs import SUITE, build_env
+from evoctl.envs.brax_suite import mujoco_warnings_as_python_warnings
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,8 @@ def test_reward_has_no_action_term(name, suite_envs):
     """evoctl's reward is brax's (default weights) minus brax's own reported action penalty, which is not zero for
     these actions; where brax has none (the pendulums), it is brax's reward. Both from the same state and action."""
     ours, spec = suite_envs[name], SUITE[name]
-    theirs = brax_envs.get_environment(name, backend="mjx", n_frames=1)
+    with mujoco_warnings_as_python_warnings():  # brax's halfcheetah.xml: MuJoCo's deprecation, not a log file
+        theirs = brax_envs.get_environment(name, backend="mjx", n_frames=1)
     theirs.sys = ours.sys  # the same model at the same timestep; brax's reward weights are the only difference
     action = jnp.linspace(-0.9, 0.7, ours.action_size)
 
