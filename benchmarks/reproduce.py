@@ -1,8 +1,14 @@
-"""Train and evaluate the methods of the paper's Table 4 (safety_reacher) and Table 5 (reacher1d, Kp sweep).
+"""Train and evaluate the methods of the paper's Table 3 (the Brax suite and reacher1d), Table 4 (safety_reacher)
+and Table 5 (reacher1d, Kp sweep).
 
-    python benchmarks/reproduce.py --budget paper|reduced [--table 4|5|all] [--seeds 0 1 2]
-                                   [--only NAME ...] [--kp 0.001 1 ...] [--time-limit SECONDS]
-                                   [--out benchmarks/results]
+    python benchmarks/reproduce.py --budget paper|reduced [--table 3|4|5|all] [--seeds 0 1 2]
+                                   [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...] [--time-limit SECONDS]
+                                   [--out benchmarks/results] [--dry-run]
+
+Table 3's order (what a short GPU sitting should measure first): EvoControl (Full State) and the six
+non-EvoControl rows on every env, Ant first and Reacher 1D last, seed by seed; then the other five EvoControl
+variants. A cell already in OUT's jsonl for this budget and device is skipped, so a later run (on a fresh machine
+too) goes on where the last one stopped; `--dry-run` lists what would run.
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
@@ -47,12 +53,32 @@ METHODS = [
     ("pd_int_velocity", ["method=pd_int_velocity"]),
     ("torque_hf", ["method=torque_hf"]),
 ]
+# Table 3: the envs in the order their cells are run, and its rows.
+TABLE3_ENVS = ["ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher", "inverted_pendulum",
+               "inverted_double_pendulum", "humanoidstandup", "reacher1d"]
+TABLE3_FIRST = ["evocontrol-full_state", "pd_position", "pd_delta", "pd_int_velocity", "torque_hf", "torque_lf",
+                "random"]
+TABLE3_THEN = ["evocontrol-residual_state", "evocontrol-target_proprio", "evocontrol-target",
+               "evocontrol-learned_gains", "evocontrol-delta_position"]
 TABLE5_KP = [1.0, 0.001, 0.1, 10.0]
 KP_FREE = {"torque_lf", "torque_hf", "random"}  # no PD term: one run serves every Kp column
 
 
-def plan(table: str, seeds: list[int], only: list[str] | None, kps: list[float] | None = None):
+def plan_table3(seeds: list[int], only: list[str] | None, envs: list[str] | None = None):
+    overrides = dict(METHODS)
     jobs = []
+    for rows in (TABLE3_FIRST, TABLE3_THEN):
+        for seed in seeds:
+            for env in envs or TABLE3_ENVS:
+                for name in rows:
+                    if not only or name in only:
+                        jobs.append((f"t3-{env}-{name}-s{seed}", [f"env={env}", *overrides[name], f"seed={seed}"]))
+    return jobs
+
+
+def plan(table: str, seeds: list[int], only: list[str] | None, kps: list[float] | None = None,
+         envs: list[str] | None = None):
+    jobs = plan_table3(seeds, only, envs) if table in ("3", "all") else []
     for seed in seeds:
         for name, ov in METHODS:
             if only and name not in only:
@@ -75,7 +101,9 @@ def device_name() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget", choices=sorted(BUDGETS), default="reduced")
-    ap.add_argument("--table", choices=["4", "5", "all"], default="all")
+    ap.add_argument("--table", choices=["3", "4", "5", "all"], default="all")
+    ap.add_argument("--envs", nargs="+", default=None, choices=TABLE3_ENVS, help="Table 3's envs (default all)")
+    ap.add_argument("--dry-run", action="store_true", help="list the cells that would run, and stop")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
@@ -89,9 +117,17 @@ def main(argv=None) -> int:
     runs_dir = Path(args.runs_dir or out / f"runs-{args.budget}")
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
+    measured = {json.loads(line)["name"] for line in log_path.read_text().splitlines() if line.strip()} \
+        if log_path.exists() else set()
     start = time.monotonic()
     done_dirs = []
-    for name, overrides in plan(args.table, args.seeds, args.only, args.kp):
+    for name, overrides in plan(args.table, args.seeds, args.only, args.kp, args.envs):
+        if name in measured:
+            print(f"skip (in {log_path.name}): {name}", flush=True)
+            continue
+        if args.dry_run:
+            print(f"would run: {name}  ({' '.join(overrides)})", flush=True)
+            continue
         if args.time_limit is not None and time.monotonic() - start > args.time_limit:
             print(f"time limit reached; not started: {name}", flush=True)
             continue

@@ -66,7 +66,11 @@ VARIANT_LABELS = {
     "learned_gains": "Learned Gains",
     "delta_position": "Delta Position",
 }
-ENV_LABELS = {"reacher1d": "Reacher 1D", "safety_reacher": "Safety Critical Reacher"}
+ENV_LABELS = {"reacher1d": "Reacher 1D", "safety_reacher": "Safety Critical Reacher", "ant": "Ant",
+              "halfcheetah": "HalfCheetah", "hopper": "Hopper", "humanoid": "Humanoid",
+              "humanoidstandup": "HumanoidStandup", "inverted_pendulum": "InvertedPendulum",
+              "inverted_double_pendulum": "InvertedDoublePendulum", "pusher": "Pusher", "reacher": "Reacher",
+              "walker2d": "Walker2d"}  # the paper's names (Table 3)
 POSITION_LAWS = ("position", "delta")  # laws whose target a_k is a joint angle (plotted with q and the goal)
 
 
