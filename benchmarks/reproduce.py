@@ -7,8 +7,8 @@ and Table 5 (reacher1d, Kp sweep).
 
 Table 3's order (what a short GPU sitting should measure first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last, seed by seed; then the other five EvoControl
-variants. A cell already in OUT's jsonl for this budget and device is skipped, so a later run (on a fresh machine
-too) goes on where the last one stopped; `--dry-run` lists what would run.
+variants. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
+fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run.
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
@@ -117,13 +117,14 @@ def main(argv=None) -> int:
     runs_dir = Path(args.runs_dir or out / f"runs-{args.budget}")
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
-    measured = {json.loads(line)["name"] for line in log_path.read_text().splitlines() if line.strip()} \
-        if log_path.exists() else set()
+    # Cells measured before, on any device, at this budget.
+    measured = {json.loads(line)["name"] for path in out.glob(f"reproduce-{args.budget}-*.jsonl")
+                for line in path.read_text().splitlines() if line.strip()}
     start = time.monotonic()
     done_dirs = []
     for name, overrides in plan(args.table, args.seeds, args.only, args.kp, args.envs):
         if name in measured:
-            print(f"skip (in {log_path.name}): {name}", flush=True)
+            print(f"skip (measured): {name}", flush=True)
             continue
         if args.dry_run:
             print(f"would run: {name}  ({' '.join(overrides)})", flush=True)
