@@ -18,7 +18,7 @@ out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
 t0=$(date +%s)
-budget=${BUDGET_S:-560}  # a shorter part, where less device time is left
+budget=${BUDGET_S:-560}  # shorter parts, where a call must end sooner
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).

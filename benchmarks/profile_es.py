@@ -25,7 +25,7 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
                    (`Run.train`, in a temporary run directory), each unit's wall time taken from the loop's progress,
                    beside the loop's pieces timed alone with a barrier after each: what the loop adds per unit
   precision_*      (--precision) `es` under jax.default_matmul_precision
-Writes OUT/profile_es-<device>[-TAG].json after every variant (a machine taken back mid-run keeps what was done).
+Writes OUT/profile_es-<device>[-TAG].json after every variant (a run cut off keeps what was done).
 XLA flags (e.g. XLA_FLAGS=--xla_gpu_enable_command_buffer=...) are recorded in the JSON; use --tag to keep runs apart.
 """
 
