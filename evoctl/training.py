@@ -1,9 +1,5 @@
-"""One training run in a run directory: the EvoControl state machine, its checkpoints, metrics and progress.
-
-RUN_DIR/
-  config.yaml                 the fully resolved config (also inside every checkpoint's metadata)
-  checkpoints/ckpt-*.parquet  the whole training state (evoctl.io.checkpoint), newest `checkpoint.keep` + best
-  metrics.parquet, tb/        per PPO update and per generation (evoctl.io.metrics)
+"""One training run in a run directory (evoctl.rundir): the EvoControl state machine, its checkpoints, metrics
+and progress.
 
 How a generation's population is evaluated is pluggable: in-process (`EvoControl.evaluate_slice` over the whole
 population) or by the Ray worker pool (evoctl.service). Everything else is the same code.
@@ -18,20 +14,15 @@ from typing import Callable
 
 import jax
 import numpy as np
-import yaml
 
-from evoctl.config import Config, from_dict
-from evoctl.io.checkpoint import CheckpointManager, read_metadata
+from evoctl import rundir
+from evoctl.config import Config
+from evoctl.io.checkpoint import CheckpointManager
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import DONE, ES_PHASE, PHASE_NAMES, EvoControl, EvoState
+from evoctl.rundir import RunDirError, check_new  # noqa: F401 - part of this module's interface
 
 _PHASE_OF_NAME = {name: phase for phase, name in PHASE_NAMES.items()}
-
-FORMAT = "evoctl-run/1"
-
-
-class RunDirError(ValueError):
-    """A run directory that cannot be used as asked (one line, shown to the user)."""
 
 
 def _scalars(metrics: dict) -> dict:
@@ -59,46 +50,19 @@ class Run:
         self._pending: Future | None = None
 
     # --- starting and resuming ----------------------------------------------------------------------------------
-    @staticmethod
-    def check_new(run_dir: str | Path) -> Path:
-        """The run directory a new run may use (absent or empty), else RunDirError; creates nothing."""
-        d = Path(run_dir)
-        if d.exists() and any(d.iterdir()):
-            raise RunDirError(f"{d}: run directory is not empty; use `evoctl resume {d}` or choose another --run-dir")
-        return d
+    check_new = staticmethod(check_new)
 
     @classmethod
     def create(cls, run_dir: str | Path, cfg: Config) -> "Run":
-        d = cls.check_new(run_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        (d / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
-        return cls(d, cfg)
+        return cls(rundir.create(run_dir, cfg), cfg)
 
     @classmethod
     def open(cls, run_dir: str | Path) -> tuple["Run", EvoState | None, list[str]]:
         """Open an existing run at its newest valid checkpoint. Returns (run, state or None, warnings)."""
-        d = Path(run_dir)
-        if not d.is_dir():
-            raise RunDirError(f"{d}: no such run directory")
-        manager = CheckpointManager(d, keep=1)
-        cfg = None
-        for path in reversed(manager.list()):
-            try:
-                cfg = from_dict(read_metadata(path)["config"])
-                break
-            except Exception:  # noqa: BLE001 - a bad file is reported by latest_valid below
-                continue
-        if cfg is None:
-            if not (d / "config.yaml").is_file():
-                raise RunDirError(f"{d}: not an evoctl run directory (no config.yaml, no checkpoint)")
-            cfg = from_dict(yaml.safe_load((d / "config.yaml").read_text()))
-        run = cls(d, cfg)
-        loaded, warnings = run.checkpoints.latest_valid({"state": state_template(run.ec)})
-        if loaded is None:
-            return run, None, warnings
-        state = jax.tree_util.tree_map(jax.numpy.asarray, loaded.groups["state"])
-        run.wall_before = float(loaded.metadata.get("progress", {}).get("wall_time", 0.0))
-        return run, state, warnings
+        opened = rundir.open_run(run_dir)
+        run = cls(opened.dir, opened.cfg)
+        run.wall_before = opened.wall_before
+        return run, opened.state, opened.warnings
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
     def save(self, state: EvoState, wall_time: float) -> Path:
@@ -126,7 +90,7 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.ec.progress(host)
         progress["wall_time"] = wall_time
-        meta = {"format": FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
+        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
         score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
         return self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
 
