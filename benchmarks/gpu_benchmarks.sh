@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
-# The GPU measurements benchmarks/results/NOTES.md still lacks, in parts that each end inside 10 minutes (560 s
-# budgets; each step under its own timeout, so a slow one leaves the next its time):
-#   bash benchmarks/gpu_session.sh A OUT   # the paper run: cold, warm, cold again; are they the same bits?;
-#                                          # CPU ES workers 1/2/4/8 on the GPU host (or A1, A2, A3: the three
-#                                          # steps one call each, about 150, 90 and 200 s)
-#   bash benchmarks/gpu_session.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
-#                                          # Ray with one GPU worker against in-process
-#   bash benchmarks/gpu_session.sh T OUT   # two cold runs, XLA's autotuning choices dumped by the first and loaded
-#                                          # by the second: the same bits? (about 130 s)
-#   bash benchmarks/gpu_session.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
-#                                          # workers; the paper run on every GPU against one GPU, bit for bit
+# evoctl's GPU benchmarks (docs/performance.md records what they measured), in parts that each end within 10 minutes
+# (a 560 s budget, BUDGET_S to change it; each step under its own timeout, so a slow one leaves the next its time):
+#   bash benchmarks/gpu_benchmarks.sh A OUT   # the paper run: cold, warm, cold again; are they the same bits?;
+#                                             # CPU ES workers 1/2/4/8 on the GPU host (A1, A2, A3: those three
+#                                             # steps alone, about 150, 90 and 200 s)
+#   bash benchmarks/gpu_benchmarks.sh B OUT   # what deterministic GPU ops cost; throughput.py at the paper's sizes;
+#                                             # Ray with one GPU worker against in-process
+#   bash benchmarks/gpu_benchmarks.sh T OUT   # two cold runs, XLA's autotuning choices dumped by the first and
+#                                             # loaded by the second: the same bits? (about 130 s)
+#   bash benchmarks/gpu_benchmarks.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
+#                                             # workers; the paper run on every GPU against one GPU, bit for bit
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
@@ -18,13 +18,13 @@ out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
 t0=$(date +%s)
-budget=${BUDGET_S:-560}  # shorter parts, where a call must end sooner
+budget=${BUDGET_S:-560}  # seconds a part may take; set it lower where a part must end sooner
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
-# Part A in three steps, each its own call if machines get taken back (a lost call then loses less): A1 and A2
-# leave their run directories on the machine for the next call while it stays warm.
+# Part A's three steps can also run one at a time (A1, A2, A3): A1 leaves its run directories in $runs, where A2
+# compares its own cold run with A1's.
 paper_runs() {  # cold and warm (the cold run's executables, from the cache): the same bits?
   timeout 240 python3 benchmarks/paper_run.py --runs cold warm --log-compiles --keep-runs "$runs" --out "$out" \
     2>&1 | tee "$out/paper_run.out"
