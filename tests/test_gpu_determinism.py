@@ -1,8 +1,8 @@
 """A GPU run is the same bits every time without XLA's determinism flags: no floating-point scatter-add in any of
 a run's compiled units depends on the order of its updates (see scatter_order.py). This is what lets evoctl leave
-XLA's GPU defaults alone: `--xla_gpu_exclude_nondeterministic_ops=true` made the ES generation 3x slower on an
-H200 (benchmarks/results/NOTES.md). Every environment in the registry is checked here too; one that
-fails needs that flag for exact resumes on a GPU."""
+XLA's GPU defaults alone: `--xla_gpu_exclude_nondeterministic_ops=true` made a paper-sized ES generation 3x slower
+on an NVIDIA H200 (0.957 s against 0.322 s; benchmarks/results/profile_es-ops-*-NVIDIA_H200.json, docs/performance.md).
+Every environment in the registry is checked here too; one that fails needs that flag for exact resumes on a GPU."""
 
 from __future__ import annotations
 
