@@ -5,7 +5,7 @@ and Table 5 (reacher1d, Kp sweep).
                                    [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...] [--time-limit SECONDS]
                                    [--out benchmarks/results] [--dry-run]
 
-Table 3's order (what a short GPU sitting should measure first): EvoControl (Full State) and the six
+Table 3's order (the most informative cells first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last, seed by seed; then the other five EvoControl
 variants. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
 fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run.

@@ -264,7 +264,7 @@ def main(argv=None) -> int:
               "xla_flags": os.environ.get("XLA_FLAGS", "")}
     result["ceiling"] = ceiling(ec, preset["batches"])
     result["ceiling_per_member"] = per_member_ceiling(ec)
-    write_result(args.out, "throughput", result)  # kept if the machine is taken back later
+    write_result(args.out, "throughput", result)  # written as it goes: a run stopped later keeps these rows
     result["bilevel"] = bilevel_rates(ec, episodes=preset["batches"][-1] if args.preset == "cpu" else 8192)
     write_result(args.out, "throughput", result)
     result["ppo"] = ppo_rate(ec, state)
