@@ -5,7 +5,7 @@ and a device trace of it summarised by kernel.
                                     [--trace] [--tag NAME] [--out benchmarks/results]
 
 Variants (same episodes, same shapes as one generation of the config: pop_size x rollouts episodes):
-  es               the generation as evoctl runs it (EvoControl._evaluate_chunk, one chunk = the population)
+  es               the generation as evoctl runs it (Units.evaluate_chunk, one chunk = the population)
   held_state       the physics state held (copied) every step past the episode's end, as evoctl did before
   solver_loop      the asset's solver at MuJoCo's default of 100 iterations (a while loop), as evoctl had before
   sparse_jacobian  the asset with jacobian="sparse": MJX factors the mass matrix with plain array ops instead of
@@ -19,7 +19,7 @@ Variants (same episodes, same shapes as one generation of the config: pop_size x
   no_network       the same bi-level episodes with the PD law alone (the floor for this rollout structure)
   physics_only     env.step with zero torque, vmapped over the generation's episodes (throughput.py's ceiling at
                    this batch)
-  ppo              not a generation: one PPO update at the config's sizes (EvoControl._ppo_update), for comparing
+  ppo              not a generation: one PPO update at the config's sizes (Units.ppo_update), for comparing
                    XLA flags on both units in one process (its seconds are per update)
   loop             not a variant: one section (its PPO updates, then its generations) run by the training loop
                    (`Run.train`, in a temporary run directory), each unit's wall time taken from the loop's progress,
@@ -51,6 +51,7 @@ from evoctl.config import load_config
 from evoctl.control.bilevel import BetaParams, BiLevel
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
+from evoctl.runtime.units import Units, units_for
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from throughput import device_name, physics_loop, reset_states, timed, write_result  # noqa: E402
@@ -137,20 +138,22 @@ def median(xs):
     return float(np.median(xs)) if xs else None
 
 
-def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
+def loop_breakdown(units: Units, state, repeats: int = 5) -> dict:
     """Section 1 through `Run.train` (every unit as a user's run does it: checkpoints, metrics, progress), then the
     same generation's pieces alone. `state` is section 1's start (PPO phase)."""
     from evoctl.io.metrics import MetricsLogger
-    from evoctl.training import Run, _scalars
+    from evoctl.learn.schedule import read_progress
+    from evoctl.training.run import Run, scalars
 
-    units: dict[str, list] = {"ppo": [], "es": []}
+    ec = units.ec
+    times: dict[str, list] = {"ppo": [], "es": []}
     with tempfile.TemporaryDirectory() as d:
         run = Run.create(Path(d) / "run", ec.cfg)
         last = [time.perf_counter()]
 
         def progress(info):
             now = time.perf_counter()
-            units.setdefault(info["kind"], []).append(now - last[0])
+            times.setdefault(info["kind"], []).append(now - last[0])
             last[0] = now
             if info["kind"] == "section":
                 raise _SectionDone
@@ -159,7 +162,7 @@ def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
             run.train(state, progress=progress)
         except _SectionDone:
             pass
-        es_state = ec._to_es_jit(jax.block_until_ready(state))
+        es_state = units.start_es(jax.block_until_ready(state))
         pieces: dict[str, list] = defaultdict(list)
         metrics = MetricsLogger(Path(d) / "metrics-alone")
 
@@ -170,22 +173,22 @@ def loop_breakdown(ec: EvoControl, state, repeats: int = 5) -> dict:
             return out
 
         for i in range(repeats + 1):  # the first round warms the pieces' own small compiles
-            inputs = clock("es_inputs", ec._es_arrays, es_state)  # as the loop, in-process
-            fitness = clock("evaluate", ec._population_fitness, inputs)
-            after, m = clock("tell", ec._tell, es_state, jnp.asarray(fitness, jnp.float32))
-            values = clock("progress_and_scalars", lambda: _scalars(ec.progress_with(after, m)[1]))  # as the loop
+            inputs = clock("es_inputs", ec.es_inputs, es_state)  # as the loop, in-process
+            fitness = clock("evaluate", units.population_fitness, inputs)
+            after, m = clock("tell", units.tell, es_state, jnp.asarray(fitness, jnp.float32))
+            values = clock("progress_and_scalars", lambda: scalars(read_progress(ec.schedule, after, m)[1]))  # as the loop
             clock("checkpoint_copy", jax.device_get, after)
             clock("checkpoint_copy_and_write", run._write, after, 0.0)  # the writer thread's work
             clock("metrics_log_and_flush", lambda: (metrics.log("es", i, values), metrics.flush()))
-            clock("ppo_update", lambda: ec._ppo_update(state)[0])
+            clock("ppo_update", lambda: units.ppo_update(state)[0])
             if i == 0:
                 pieces.clear()
         metrics.close()
     alone = {k: median(v) for k, v in pieces.items()}
     es_alone = sum(alone[k] for k in ("es_inputs", "evaluate", "tell", "progress_and_scalars", "metrics_log_and_flush"))
-    return {"in_loop": {"ppo_median_s": median(units["ppo"][1:]), "ppo_count": len(units["ppo"]),
-                        "es_median_s": median(units["es"][1:]), "es_count": len(units["es"]),
-                        "ppo_times_s": units["ppo"], "es_times_s": units["es"]},
+    return {"in_loop": {"ppo_median_s": median(times["ppo"][1:]), "ppo_count": len(times["ppo"]),
+                        "es_median_s": median(times["es"][1:]), "es_count": len(times["es"]),
+                        "ppo_times_s": times["ppo"], "es_times_s": times["es"]},
             "alone_median_s": alone,
             # What the loop does per generation in its own thread (the checkpoint's copy and write are the writer's).
             "es_pieces_sum_s": es_alone}
@@ -205,11 +208,12 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"--variants: unknown {', '.join(unknown)}")
     cfg = load_config("configs/reacher1d.yaml", args.overrides)
-    ec = EvoControl.from_config(cfg)
+    units = units_for(cfg)
+    ec = units.ec
     e = cfg.es
-    ppo_state = state = ec.init()
-    state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
-    x = ec.es_inputs(state)
+    ppo_state = state = units.init()
+    state = units.start_es(state.replace(section=jnp.int32(1), alpha=ec.schedule.alpha(1)))
+    x = units.es_inputs(state)
     idx = np.arange(e.pop_size, dtype=np.int32)
     args5 = (x["center"], x["std"], x["gen_key"], x["rho_params"], x["alpha"])
     bl, beta = ec.bilevel, ec.bilevel.beta
@@ -218,7 +222,7 @@ def main(argv=None) -> int:
     fields = {f.name: getattr(bl, f.name) for f in dataclasses.fields(bl)}
 
     builders = {
-        "es": lambda: lambda *a: ec._evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
+        "es": lambda: lambda *a: units.evaluate_chunk(a[0], a[1], a[2], idx, a[3], a[4]),
         "held_state": lambda: fitness_fn(ec, HeldStateBiLevel(**fields), own),
         "solver_loop": lambda: fitness_fn(ec, with_model_options(ec, iterations=100), own),
         "sparse_jacobian": lambda: fitness_fn(ec, with_model_options(ec, jacobian=mujoco.mjtJacobian.mjJAC_SPARSE), own),
@@ -240,7 +244,7 @@ def main(argv=None) -> int:
     reference = np.asarray(es(*args5))
     for name in wanted:
         if name == "loop":
-            result["loop"] = r = loop_breakdown(ec, ppo_state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
+            result["loop"] = r = loop_breakdown(units, ppo_state.replace(section=jnp.int32(1), alpha=ec.schedule.alpha(1)))
             print(f"  loop: in the loop PPO {r['in_loop']['ppo_median_s']:.4f} s, ES {r['in_loop']['es_median_s']:.4f} s; "
                   f"pieces alone (median s): " + ", ".join(f"{k} {v:.4f}" for k, v in r["alone_median_s"].items()))
             write_result(args.out, stem, result)
@@ -250,7 +254,7 @@ def main(argv=None) -> int:
             first, best = timed(physics_loop(ec, with_nn=False, steps=bl.episode_steps), states, x["center"])
             same = diff = None
         elif name == "ppo":
-            first, best = timed(lambda s: ec._ppo_update(s)[0], ppo_state)
+            first, best = timed(lambda s: units.ppo_update(s)[0], ppo_state)
             p = cfg.ppo
             result["variants"][name] = {"seconds": best, "hl_steps_per_s": p.num_envs * p.num_steps / best,
                                         "low_level_steps": p.num_envs * p.num_steps * bl.G, "compile_s": first - best}
@@ -271,7 +275,7 @@ def main(argv=None) -> int:
         write_result(args.out, stem, result)
     for precision in ("bfloat16", "tensorfloat32", "float32") if args.precision else ():
         with jax.default_matmul_precision(precision):
-            fn = jax.jit(lambda *a: ec._evaluate_chunk.__wrapped__(a[0], a[1], a[2], idx, a[3], a[4]))
+            fn = jax.jit(lambda *a: units.evaluate_chunk.__wrapped__(a[0], a[1], a[2], idx, a[3], a[4]))
             first, best = timed(fn, *args5)
             diff = float(np.max(np.abs(np.asarray(fn(*args5)) - reference)))
         result["variants"][f"precision_{precision}"] = {"seconds": best, "steps_per_s": steps / best,
@@ -279,7 +283,7 @@ def main(argv=None) -> int:
         print(f"  precision {precision:<14} {best:8.3f} s  max |fitness - es| {diff:.2e}")
     traced = {"trace": (lambda: es(*args5), bl.horizon * bl.G)}
     if "ppo" in wanted:  # sequential low-level steps of one update: its rollout's
-        traced["trace_ppo"] = (lambda: ec._ppo_update(ppo_state)[0], cfg.ppo.num_steps * bl.G)
+        traced["trace_ppo"] = (lambda: units.ppo_update(ppo_state)[0], cfg.ppo.num_steps * bl.G)
     for key, (fn, serial_steps) in traced.items() if args.trace else ():
         with tempfile.TemporaryDirectory() as d:
             with jax.profiler.trace(d, create_perfetto_trace=True):

@@ -1,4 +1,4 @@
-"""What Ray costs per ES generation: one generation's population evaluated in-process (`EvoControl.evaluate_slice`
+"""What Ray costs per ES generation: one generation's population evaluated in-process (`Units.slice_fitness`
 over the whole population, the default `evaluate`) and through ESWorkerPools of `--workers` sizes (1 and 2 by
 default), on the same inputs. All are timed in turn, `--repeats` times, on a warm local Ray; medians are compared,
 and the fitness must be bitwise the same in all. Scaling efficiency of n workers = t(1 worker) / (n * t(n workers)).
@@ -32,7 +32,8 @@ import numpy as np
 import ray
 
 from evoctl.config import load_config
-from evoctl.learn.evocontrol import ES_PHASE, EvoControl
+from evoctl.learn.schedule import ES_PHASE
+from evoctl.runtime.units import units_for
 from evoctl.service.workers import ESWorkerPool
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,10 +127,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     cfg = load_config(args.config, DEFAULTS + args.overrides)
-    ec = EvoControl.from_config(cfg)
-    state = ec.init()
-    state = state.replace(section=jnp.int32(1), phase=jnp.int32(ES_PHASE), alpha=ec.alpha_for_section(1))
-    inputs = ec.es_inputs(state)
+    units = units_for(cfg)
+    ec = units.ec
+    state = units.init()
+    state = state.replace(section=jnp.int32(1), phase=jnp.int32(ES_PHASE), alpha=ec.schedule.alpha(1))
+    inputs = units.es_inputs(state)
     pop = cfg.es.pop_size
 
     # Ray runs workers at nice 15 (its own services stay responsive); on a shared machine that would time the
@@ -141,7 +143,7 @@ def main(argv=None) -> int:
     if not jax.config.jax_compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="evoctl-ray-overhead-"))
     t = time.perf_counter()
-    ec.evaluate_slice(inputs, 0, pop)
+    units.slice_fitness(inputs, 0, pop)
     print(f"in-process compile and first generation: {time.perf_counter() - t:.1f} s", flush=True)
     ray.init(num_cpus=max(sum(sizes) + 1, os.cpu_count()), include_dashboard=False)  # every pool at once
     cpu = jax.default_backend() == "cpu"
@@ -150,7 +152,7 @@ def main(argv=None) -> int:
     gpus = int(ray.cluster_resources().get("GPU", 0))
     alone = args.one_at_a_time or (not cpu and sum(sizes) > gpus)
     groups = [[n] for n in sizes] if alone else [sizes]
-    in_process = lambda x: ec.evaluate_slice(x, 0, pop)
+    in_process = lambda x: units.slice_fitness(x, 0, pop)
     times: dict[str, list[float]] = {"in-process": []}
     same, moved, reference = True, None, None
     try:

@@ -32,7 +32,7 @@ def main(argv=None) -> int:
         if state is None:
             print(f"{d}: no valid checkpoint", file=sys.stderr)
             return 2
-        states.append((run.ec.progress(state), jax.tree_util.tree_flatten_with_path(jax.device_get(state))))
+        states.append((run.progress(state), jax.tree_util.tree_flatten_with_path(jax.device_get(state))))
     (pa, (la, ta)), (pb, (lb, tb)) = states
     if ta != tb:
         print("the two states do not have the same structure", file=sys.stderr)

@@ -27,6 +27,7 @@ from throughput import device_name, physics_loop, ppo_rate, reset_states, timed,
 from evoctl.config import load_config
 from evoctl.envs import SUITE
 from evoctl.learn.evocontrol import EvoControl
+from evoctl.runtime.units import units_for
 
 
 def per_member_states(ec: EvoControl):
@@ -37,7 +38,8 @@ def per_member_states(ec: EvoControl):
 
 def measure(env: str, overrides: list[str], steps: int) -> dict:
     cfg = load_config(f"configs/brax/{env}.yaml", overrides)
-    ec = EvoControl.from_config(cfg)
+    units = units_for(cfg)
+    ec = units.ec
     e = cfg.es
     episodes = e.pop_size * e.rollouts
     row = {"env": env, "episodes": episodes, "ceiling_steps": steps, **ec.bilevel.env.describe()}
@@ -52,15 +54,15 @@ def measure(env: str, overrides: list[str], steps: int) -> dict:
     first, best = timed(physics_loop(ec, True, steps, per_member=True), per_member_states(ec), flats, repeats=2)
     row["raw_beta_nn"] = {"steps_per_s": episodes * steps / best, "compile_s": first - best}
 
-    state = ec.init()
-    es_state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
-    first, best = timed(lambda x: ec.evaluate_slice(x, 0, e.pop_size), ec.es_inputs(es_state), repeats=2)
+    state = units.init()
+    es_state = units.start_es(state.replace(section=jnp.int32(1), alpha=ec.schedule.alpha(1)))
+    first, best = timed(lambda x: units.slice_fitness(x, 0, e.pop_size), units.es_inputs(es_state), repeats=2)
     gen_steps = episodes * ec.bilevel.episode_steps
     row["es"] = {"generation_s": best, "steps_per_s": gen_steps / best, "compile_s": first - best}
     # The whole paper-budget run, estimated from its units (benchmarks/paper_run.py measures one end to end).
-    row["ppo"] = ppo_rate(ec, state)
-    n_ppo = ec.sections * ec.updates_per_section
-    n_es = sum(ec._evolves(k) for k in range(ec.sections)) * ec.generations
+    row["ppo"] = ppo_rate(units, state)
+    n_ppo = ec.schedule.sections * ec.schedule.updates_per_section
+    n_es = sum(ec.schedule.evolves(k) for k in range(ec.schedule.sections)) * ec.schedule.generations
     row["estimated_run_s"] = n_ppo * row["ppo"]["update_s"] + n_es * row["es"]["generation_s"]
     row["es_over_raw"] = row["es"]["steps_per_s"] / row["raw"]["steps_per_s"]
     row["es_over_raw_beta_nn"] = row["es"]["steps_per_s"] / row["raw_beta_nn"]["steps_per_s"]

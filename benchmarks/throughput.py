@@ -25,11 +25,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from evoctl.config import load_config
 from evoctl.control.bilevel import BetaParams
 from evoctl.learn.evocontrol import EvoControl
+from evoctl.runtime.units import Units, units_for
 
 PRESETS = {
     # The paper's sizes (appendices F-G); ES chunk = the whole population so a generation is one call.
@@ -155,20 +155,21 @@ def bilevel_rates(ec: EvoControl, episodes: int) -> list[dict]:
     return rows
 
 
-def es_generation(ec: EvoControl, state, workers: list[int], skip_ray: bool) -> dict:
+def es_generation(units: Units, state, workers: list[int], skip_ray: bool) -> dict:
+    ec = units.ec
     e = ec.cfg.es
-    inputs = ec.es_inputs(state)
+    inputs = units.es_inputs(state)
     t = time.perf_counter()
-    ec.evaluate_slice(inputs, 0, e.pop_size)
+    units.slice_fitness(inputs, 0, e.pop_size)
     first = time.perf_counter() - t
     best = float("inf")
     for _ in range(3):
         t = time.perf_counter()
-        fitness = ec.evaluate_slice(inputs, 0, e.pop_size)
+        fitness = units.slice_fitness(inputs, 0, e.pop_size)
         best = min(best, time.perf_counter() - t)
     steps = e.pop_size * e.rollouts * ec.bilevel.episode_steps
     fitness = jnp.asarray(fitness)
-    tell_first, tell_best = timed(lambda s, f: ec._tell(s, f)[0], state, fitness)
+    tell_first, tell_best = timed(lambda s, f: units.tell(s, f)[0], state, fitness)
     out = {"pop_size": e.pop_size, "rollouts": e.rollouts, "chunk": e.chunk, "in_process_s": best,
            "steps_per_s": steps / best, "compile_s": first - best, "tell_s": tell_best,
            "tell_compile_s": tell_first - tell_best, "ray": []}
@@ -200,16 +201,17 @@ def es_generation(ec: EvoControl, state, workers: list[int], skip_ray: bool) -> 
     return out
 
 
-def ppo_rate(ec: EvoControl, state) -> dict:
+def ppo_rate(units: Units, state) -> dict:
     """A PPO update at the config's sizes, and the compile of each of its two programs (the episode starts and the
     update proper: first call less a steady one)."""
-    starts_first, starts_best = timed(ec._ppo_starts, state)
-    starts = ec._ppo_starts(state)
-    step_first, step_best = timed(lambda s, st: ec._ppo_step(s, st)[0], state, starts)
+    ec = units.ec
+    starts_first, starts_best = timed(units.ppo_episode_starts, state)
+    starts = units.ppo_episode_starts(state)
+    step_first, step_best = timed(lambda s, st: units.ppo_step(s, st)[0], state, starts)
     s, best = state, float("inf")
     for _ in range(3):
         t = time.perf_counter()
-        s, _ = ec._ppo_update(s)
+        s, _ = units.ppo_update(s)
         jax.block_until_ready(s)
         best = min(best, time.perf_counter() - t)
     p = ec.cfg.ppo
@@ -252,12 +254,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     preset = PRESETS[args.preset]
     cfg = load_config("configs/reacher1d.yaml", preset["overrides"] + args.overrides)
-    ec = EvoControl.from_config(cfg)
+    units = units_for(cfg)
+    ec = units.ec
     print(f"device: {device_name()}  backend: {jax.default_backend()}  preset: {args.preset}")
 
     compile_s = {}
     t = time.perf_counter()
-    state = jax.block_until_ready(ec.init())
+    state = jax.block_until_ready(units.init())
     compile_s["init"] = time.perf_counter() - t
     result = {"device": device_name(), "backend": jax.default_backend(), "preset": args.preset,
               "config": cfg.model_dump(mode="json"), "jax": jax.__version__,
@@ -267,10 +270,10 @@ def main(argv=None) -> int:
     write_result(args.out, "throughput", result)  # written as it goes: a run stopped later keeps these rows
     result["bilevel"] = bilevel_rates(ec, episodes=preset["batches"][-1] if args.preset == "cpu" else 8192)
     write_result(args.out, "throughput", result)
-    result["ppo"] = ppo_rate(ec, state)
+    result["ppo"] = ppo_rate(units, state)
     write_result(args.out, "throughput", result)
-    es_state = ec._to_es_jit(state.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1)))
-    result["es"] = es_generation(ec, es_state, preset["workers"], args.skip_ray)
+    es_state = units.start_es(state.replace(section=jnp.int32(1), alpha=ec.schedule.alpha(1)))
+    result["es"] = es_generation(units, es_state, preset["workers"], args.skip_ray)
     write_result(args.out, "throughput", result)
     result["checkpoint"] = checkpoint_cost(ec, state)
 
@@ -282,9 +285,9 @@ def main(argv=None) -> int:
     own = [r["steps_per_s"] for r in result["ceiling"] if r["beta_nn"] and r["batch"] == episodes]
     # The checkpoints' share of a section (its PPO updates and generations), at the config's checkpoint settings:
     # every `ppo_every` updates, every generation (or none), and at the phase change and the section's end.
-    section_s = ec.updates_per_section * result["ppo"]["update_s"] + ec.generations * result["es"]["in_process_s"]
+    section_s = ec.schedule.updates_per_section * result["ppo"]["update_s"] + ec.schedule.generations * result["es"]["in_process_s"]
     c = cfg.checkpoint
-    units = ec.updates_per_section // c.ppo_every + (ec.generations if c.every == "generation" else 0) + 2
+    units = ec.schedule.updates_per_section // c.ppo_every + (ec.schedule.generations if c.every == "generation" else 0) + 2
     result["ratios"] = {
         "es_over_ceiling_with_beta_nn": result["es"]["steps_per_s"] / best_nn,
         "es_over_ceiling_with_beta_nn_at_its_batch": result["es"]["steps_per_s"] / own[0] if own else None,
@@ -294,8 +297,8 @@ def main(argv=None) -> int:
         "checkpoint_write_over_section": units * result["checkpoint"]["write_s"] / section_s,
     }
     # The whole paper-budget run, estimated from the measured units (measured end to end by benchmarks/paper_run.py).
-    n_ppo = ec.sections * ec.updates_per_section
-    n_es = sum(ec._evolves(k) for k in range(ec.sections)) * ec.generations
+    n_ppo = ec.schedule.sections * ec.schedule.updates_per_section
+    n_es = sum(ec.schedule.evolves(k) for k in range(ec.schedule.sections)) * ec.schedule.generations
     result["estimated_run_s"] = n_ppo * result["ppo"]["update_s"] + n_es * result["es"]["in_process_s"]
     compile_s.update({**result["ppo"]["compile_s"], "es_chunk": result["es"]["compile_s"],
                       "tell": result["es"]["tell_compile_s"]})

@@ -12,11 +12,11 @@ warnings.filterwarnings("ignore", message=r".*Brax System, piplines.*")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # XLA's GPU flags stay as the user sets them. No scatter-add in evoctl's programs depends on the order of its
 # updates (tests/test_gpu_determinism.py), so XLA's atomics give the same bits every run; excluding
-# nondeterministic ops (--xla_gpu_exclude_nondeterministic_ops=true) made the ES generation 3x slower on an H200,
-# for a guarantee these programs already have. Ray actors inherit the driver's XLA_FLAGS (service.workers.actor_env).
-# XLA's CPU fusion emitters recompute every value a deep kinematic chain reads through a slice, at a cost that grows
-# about 15x a level: MJX's kinematics of Pusher's 7-body arm ran ~80x slower with them on a CPU
-# (benchmarks/pusher_profile.py), and compiles took longer. Off, trajectories agree to float32 rounding. Only the
+# nondeterministic ops (--xla_gpu_exclude_nondeterministic_ops=true) would slow the ES generation several times
+# over for a guarantee these programs already have (docs/performance.md). Ray actors inherit the driver's XLA_FLAGS
+# (runtime.environment.actor_env). XLA's CPU fusion emitters recompute every value a deep kinematic chain reads
+# through a slice, at a cost that grows geometrically with the chain's depth: Pusher's 7-body arm is the worst case
+# (benchmarks/pusher_profile.py, docs/performance.md), and compiles take longer. Off, trajectories agree to float32 rounding. Only the
 # CPU backend reads the flag; it must be set before JAX starts its backend, and a user's own setting wins.
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()

@@ -87,18 +87,31 @@ def _progress_bar(total: int):
                     TextColumn("eta"), TimeRemainingColumn(), transient=False)
 
 
-def _train_loop(cfg, args, open_run) -> int:
-    """Start the evaluator (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
-    be reached leaves no run directory behind."""
-    from evoctl.service.launch import evaluator_for
+def executor_for(cfg, args):
+    """In-process when asked, or for the PPO-only methods (no population to farm out); else the Ray service."""
+    if getattr(args, "in_process", False) or cfg.method != "evocontrol":
+        from evoctl.runtime.units import units_for
+        from evoctl.training.executor import InProcessExecutor
 
-    evaluate, extra, close = evaluator_for(cfg, args)
+        return InProcessExecutor(units_for(cfg))
+    from evoctl.config import workers_setting
+    from evoctl.service.driver import RayExecutor
+
+    workers = getattr(args, "workers", None)
+    workers = None if workers is None else workers_setting(workers, "--workers")
+    return RayExecutor.start(cfg, workers=workers, address=getattr(args, "address", None))
+
+
+def _train_loop(cfg, args, open_run) -> int:
+    """Start the executor (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
+    be reached leaves no run directory behind."""
+    executor = executor_for(cfg, args)
     try:
         run, state = open_run()
-        ec = run.ec
-        total = ec.units_total
+        schedule = run.ec.schedule
+        total = schedule.units_total
         with _progress_bar(total) as bar:
-            start = ec.progress(state)["units_done"] if state is not None else 0
+            start = run.progress(state)["units_done"] if state is not None else 0
             task = bar.add_task("starting", total=total, completed=start)
             last = {}  # the newest figures, kept while units that don't report them run
 
@@ -108,30 +121,29 @@ def _train_loop(cfg, args, open_run) -> int:
                     last["ret"] = m["returned_episode_return"]
                 if "fitness_mean" in m:
                     last["fit"] = m["fitness_mean"]
-                text = f"section {info['section'] + 1}/{ec.sections} {info['phase']} a={info['alpha']:.3f}"
+                text = f"section {info['section'] + 1}/{schedule.sections} {info['phase']} a={info['alpha']:.3f}"
                 text += "".join(f" {k}={v:.2f}" for k, v in last.items())
                 bar.update(task, completed=info["units_done"], description=text)
 
-            # Under Ray, `evaluate` is the service, whose learner actor also runs PPO.
-            run.train(state, evaluate=evaluate, progress=progress, extra_metrics=extra,
-                      ppo_update=getattr(evaluate, "ppo_update", None))
+            run.train(state, executor, progress=progress)
     finally:
-        close()
+        executor.close()
     print(f"done: {run.dir}  (evaluate with: evoctl eval {run.dir})")
     return 0
 
 
 def cmd_train(args) -> int:
     from evoctl.config import load_config
+    from evoctl.rundir import check_new
     from evoctl.training import Run
 
     cfg = load_config(args.config, args.overrides, args.seed)
     run_dir = args.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}" +
                                           (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + f"-s{cfg.seed}")
-    Run.check_new(run_dir)  # before any cluster is started
-    from evoctl.learn.evocontrol import EvoControl
+    check_new(run_dir)  # before any cluster is started
+    from evoctl.runtime.units import units_for
 
-    EvoControl.from_config(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
+    units_for(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
 
     def create():
         run = Run.create(run_dir, cfg)
@@ -158,7 +170,7 @@ def cmd_resume(args) -> int:
             raise UsageError(f"{run.dir}: no valid checkpoint to resume from (nothing was deleted)")
         print(f"{run.dir}: no checkpoint yet; starting from the beginning", file=sys.stderr)
     else:
-        info = run.ec.progress(state)
+        info = run.progress(state)
         print(f"resuming {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
     return _train_loop(run.cfg, args, lambda: (run, state))
 
@@ -176,7 +188,7 @@ def cmd_eval(args) -> int:
     returns = evaluate_returns(run.ec, state, episodes, seed)
     result = summary(run.ec, returns)
     result["run_dir"] = str(run.dir)
-    result["progress"] = run.ec.progress(state)
+    result["progress"] = run.progress(state)
     if args.json:
         print(json.dumps(result))
     else:
@@ -193,33 +205,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-def use_compilation_cache(environ=os.environ, config=None) -> str | None:
-    """Turn on JAX's persistent compilation cache for the CLI, so a second run of a config skips compiling (45 s of
-    a 2 min 18 s paper-budget run on an H100, benchmarks/results/NOTES.md). A cache already configured (e.g. by
-    JAX_COMPILATION_CACHE_DIR) is kept; EVOCTL_COMPILATION_CACHE=off leaves it off; else
-    $XDG_CACHE_HOME/evoctl/jax (~/.cache/evoctl/jax). Either way every compile is kept, the small ones too, unless
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise (JAX keeps only those over 1 s: the 24 small programs a
-    process compiles took 1.28 s of a warm paper run on an H200, and 0.5 s of the tiny config's 5.7 s warm run on 2
-    CPU cores). Ray workers inherit both (service.workers.actor_env). `config` is jax.config unless a test passes a
-    stand-in."""
-    if config is None:
-        import jax
-
-        config = jax.config
-    path = config.jax_compilation_cache_dir
-    if not path:
-        if environ.get("EVOCTL_COMPILATION_CACHE", "").lower() in ("off", "0", "false", "no"):
-            return None
-        base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        path = os.path.join(base, "evoctl", "jax")
-        config.update("jax_compilation_cache_dir", path)
-    # JAX's default, untouched (a test session, or a user, may have chosen another minimum).
-    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in environ and \
-            config.jax_persistent_cache_min_compile_time_secs == 1.0:
-        config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return path
-
-
 COMMANDS = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "report": cmd_report, "envs": cmd_envs}
 
 
@@ -227,10 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from evoctl.config import ConfigError
     from evoctl.io.checkpoint import CheckpointError
-    from evoctl.service.launch import ServiceError
-    from evoctl.training import RunDirError
+    from evoctl.rundir import RunDirError
+    from evoctl.service.errors import ServiceError
 
     if args.command in ("train", "resume", "eval", "report"):
+        from evoctl.runtime.environment import use_compilation_cache
+
         use_compilation_cache()
     try:
         return COMMANDS[args.command](args)

@@ -23,6 +23,17 @@ METHODS = (
     "torque_lf",
     "random",
 )
+# The paper's row labels (Tables 3-5); evoctl.eval adds the variant to evocontrol's and the rate to the torque ones'.
+METHOD_LABELS = {
+    "evocontrol": "EvoControl",
+    "pd_position": "Fixed Cont. - PD Position",
+    "pd_delta": "Fixed Cont. - PD Position Delta",
+    "pd_velocity": "Fixed Cont. - PD Velocity",
+    "pd_int_velocity": "Fixed Cont. - PD Int. Velocity",
+    "torque_hf": "Direct Torque Cont. - High Freq.",
+    "torque_lf": "Direct Torque Cont. - Low Freq.",
+    "random": "Fixed Cont. - Random",
+}
 # evoctl's reachers (appendices E.2-E.3) and brax's suite (Table 3, appendix E.1); evoctl.envs builds them.
 ENVS = (
     "reacher1d",
@@ -38,7 +49,29 @@ ENVS = (
     "reacher",
     "walker2d",
 )
+ENV_LABELS = {  # the paper's names (Table 3)
+    "reacher1d": "Reacher 1D",
+    "safety_reacher": "Safety Critical Reacher",
+    "ant": "Ant",
+    "halfcheetah": "HalfCheetah",
+    "hopper": "Hopper",
+    "humanoid": "Humanoid",
+    "humanoidstandup": "HumanoidStandup",
+    "inverted_pendulum": "InvertedPendulum",
+    "inverted_double_pendulum": "InvertedDoublePendulum",
+    "pusher": "Pusher",
+    "reacher": "Reacher",
+    "walker2d": "Walker2d",
+}
 VARIANTS = ("full_state", "residual_state", "target_proprio", "target", "learned_gains", "delta_position")
+VARIANT_LABELS = {
+    "full_state": "Full State",
+    "residual_state": "Residual State",
+    "target_proprio": "Target + Proprio.",
+    "target": "Target",
+    "learned_gains": "Learned Gains",
+    "delta_position": "Delta Position",
+}
 
 
 class ConfigError(ValueError):
@@ -118,12 +151,30 @@ class ESConfig(_Strict):
         return v
 
 
+def workers_setting(value, field: str = "service.workers"):
+    """A worker count as a user writes it: a positive number or 'auto' (the one check, for the config and --workers)."""
+    if value == "auto":
+        return value
+    n = value if isinstance(value, int) and not isinstance(value, bool) else int(value) if str(value).isdigit() else 0
+    if n < 1:
+        raise ConfigError(f"{field}: expected a positive number or 'auto', got {value!r}")
+    return n
+
+
 class ServiceConfig(_Strict):
     workers: int | Literal["auto"] = "auto"
     address: str | None = None
     worker_timeout_s: float = Field(600.0, gt=0)
     no_worker_timeout_s: float = Field(300.0, gt=0)
     dashboard_host: str = "127.0.0.1"
+
+    @field_validator("workers", mode="before")
+    @classmethod
+    def _workers(cls, v):
+        try:
+            return workers_setting(v)
+        except ConfigError as err:
+            raise ValueError(str(err).removeprefix("service.workers: ")) from None
 
 
 class CheckpointConfig(_Strict):
@@ -157,7 +208,7 @@ class Config(_Strict):
 def _first_error(err: ValidationError) -> str:
     e = err.errors()[0]
     field = ".".join(str(p) for p in e["loc"] if not str(p).startswith("function-after")) or "config"
-    msg = e["msg"]
+    msg = e["msg"].removeprefix("Value error, ")  # pydantic's prefix for a validator's own message
     if e["type"] == "extra_forbidden":
         msg = "unknown key"
     elif e["type"] == "literal_error":
@@ -194,6 +245,11 @@ def from_dict(data: dict) -> Config:
         return Config.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_first_error(err)) from None
+
+
+def with_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """`cfg` with `--set`-style overrides applied, validated as a whole."""
+    return from_dict(apply_overrides(cfg.model_dump(mode="json"), overrides)) if overrides else cfg
 
 
 def load_config(path: str | Path | None, overrides: list[str] | None = None, seed: int | None = None) -> Config:

@@ -18,6 +18,7 @@ import yaml
 from evoctl.config import Config, from_dict
 from evoctl.io.checkpoint import CheckpointManager, read_metadata
 from evoctl.learn.evocontrol import EvoControl, EvoState
+from evoctl.runtime.units import units_for
 
 FORMAT = "evoctl-run/1"
 
@@ -70,8 +71,9 @@ def open_run(run_dir: str | Path) -> OpenedRun:
     if not d.is_dir():
         raise RunDirError(f"{d}: no such run directory")
     cfg = read_config(d)
-    ec = EvoControl.from_config(cfg)
-    loaded, warnings = CheckpointManager(d, keep=1).latest_valid({"state": ec.state_shapes()})
+    units = units_for(cfg)
+    ec = units.ec
+    loaded, warnings = CheckpointManager(d, keep=1).latest_valid({"state": units.state_shapes()})
     if loaded is None:
         return OpenedRun(d, cfg, ec, None, warnings, 0.0)
     state = jax.tree_util.tree_map(jax.numpy.asarray, loaded.groups["state"])

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoctl.learn.aot import BackgroundCompiled
+from evoctl.runtime.compile import BackgroundCompiled
 
 
 def test_compiled_signature_is_used_and_others_fall_back_to_jit():
@@ -43,7 +43,7 @@ def test_lowering_runs_one_at_a_time_in_the_order_asked():
     import threading
     import time
 
-    from evoctl.learn.aot import _Serial
+    from evoctl.runtime.compile import _Serial
 
     serial, order, active, overlaps = _Serial(), [], [0], []
     lock = threading.Lock()

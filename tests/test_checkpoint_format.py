@@ -31,7 +31,8 @@ from evoctl.config import load_config
 from evoctl.control.lowlevel import BetaNet
 from evoctl.eval.evaluate import episode_keys, evaluate_returns, trace
 from evoctl.io.checkpoint import load_checkpoint, read_metadata
-from evoctl.training import Run, state_template
+from evoctl.runtime.units import units_for
+from evoctl.training import Run
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "checkpoint-format.md"
@@ -117,7 +118,7 @@ def test_replay_of_a_mid_run_checkpoint(evocontrol_run):
     mid = [p for p in t.run.checkpoints.list() if read_metadata(p)["progress"]["section"] == 0
            and read_metadata(p)["progress"]["phase"] == "es"]
     assert mid, [read_metadata(p)["progress"] for p in t.run.checkpoints.list()]
-    groups, _ = load_checkpoint(mid[-1], {"state": state_template(t.ec)})
+    groups, _ = load_checkpoint(mid[-1], {"state": units_for(t.cfg).state_shapes()})
     state = jax.tree_util.tree_map(jnp.asarray, groups["state"])
     assert float(state.alpha) == 1.0
     returns = evaluate_returns(t.ec, state, EPISODES, t.cfg.eval.seed)  # the same compiled shapes as above

@@ -13,7 +13,8 @@ import pytest
 from evoctl.cli import main
 from evoctl.config import load_config
 from evoctl.learn.evocontrol import EvoControl
-from evoctl.training import Run
+from evoctl.runtime.units import Units, units_for
+from evoctl.training import Run, run_to_end
 
 TINY = "configs/tiny.yaml"
 
@@ -68,7 +69,7 @@ def test_unreachable_cluster_exits_1_and_leaves_no_run_dir(tmp_path, capsys):
 def test_compilation_cache_default_respects_existing_and_off(tmp_path):
     import jax
 
-    from evoctl.cli import use_compilation_cache
+    from evoctl.runtime.environment import use_compilation_cache
 
     configured = jax.config.jax_compilation_cache_dir
     assert configured and use_compilation_cache({}) == configured  # the test session's cache is kept
@@ -133,10 +134,10 @@ def test_training_returns_only_after_its_background_compiles(trained_run, tmp_pa
 
     shutil.copytree(trained_run, tmp_path / "done")
     run, state, _ = Run.open(tmp_path / "done")
-    assert run.ec.progress(state)["phase"] == "done"
-    run.ec = EvoControl(run.ec.cfg, run.ec.bilevel)  # its own units: the shared instance compiled them long ago
+    assert run.progress(state)["phase"] == "done"
+    run.units = Units(EvoControl.from_config(run.cfg, run.ec.bilevel))  # its own: the shared ones compiled long ago
     run.train(state)
-    started = run.ec._background_compiles
+    started = run.units._background
     assert len(started) >= 3 and all(f.done() for f in started)
 
 
@@ -179,7 +180,7 @@ def assert_same_bits(a_state, b_state) -> None:
 @pytest.fixture(scope="module")
 def uninterrupted():
     cfg = load_config(TINY)
-    return EvoControl.from_config(cfg).run(), cfg
+    return run_to_end(units_for(cfg)), cfg
 
 
 @pytest.mark.parametrize("kill_after_units", [1, 3, 7, 12])
@@ -265,12 +266,12 @@ def test_the_loop_reads_the_device_in_batches(tmp_path, uninterrupted, monkeypat
 def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted, monkeypatch):
     """The loop hands a checkpoint to the writer thread and runs the next unit: the writer here waits for that
     unit's progress report (it would time out if the loop waited for the write). Every unit ran the executable
-    compiled in the background (nothing went through jit), and the run's bits are those of `EvoControl.run`."""
+    compiled in the background (nothing went through jit), and the run's bits are those of `run_to_end`."""
     import threading
 
     reference, cfg = uninterrupted
     run = Run.create(tmp_path / "run", cfg)
-    run.ec = EvoControl(cfg, run.ec.bilevel)  # its own units, so the check below sees only this run's compiles
+    run.units = Units(EvoControl.from_config(cfg, run.ec.bilevel))  # its own, so the check sees only this run's
     next_unit_ran, overlapped = threading.Event(), []
     real_write = run._write
 
@@ -282,9 +283,10 @@ def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted,
     monkeypatch.setattr(run, "_write", slow_write)
     final = run.train(progress=lambda info: next_unit_ran.set())
     assert len(overlapped) > 3 and all(overlapped), "each write overlapped the unit after it"
-    units = run.ec._init_jit, run.ec._ppo_starts, run.ec._ppo_step, run.ec._evaluate_chunk, run.ec._tell
+    u = run.units
+    units = u.init, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
     assert [u.jitted._cache_size() for u in units] == [0] * 5, "nothing went through jit"
-    started = {id(f) for f in run.ec._background_compiles}
+    started = {id(f) for f in run.units._background}
     assert all(id(u._compiled) in started for u in units), "the loop ran the background-compiled units"
     assert_same_bits(reference, final)
     _, state, _ = Run.open(tmp_path / "run")

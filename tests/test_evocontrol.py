@@ -10,91 +10,105 @@ import pytest
 from evoctl.config import load_config
 from evoctl.control.lowlevel import VARIANTS
 from evoctl.learn import pgpe
-from evoctl.learn.evocontrol import DONE, ES_PHASE, EvoControl
+from evoctl.learn.schedule import DONE, ES_PHASE, Schedule, read_progress
+from evoctl.runtime.units import units_for
+from evoctl.training import InProcessExecutor, advance, run_to_end
 
 
 def tiny(*overrides):
     return load_config("configs/tiny.yaml", list(overrides))
 
 
-@pytest.fixture(scope="module")
-def ec():
-    return EvoControl.from_config(tiny())
+def step(units, state):
+    return advance(units, state, InProcessExecutor(units))
 
 
 @pytest.fixture(scope="module")
-def es_state(ec):
+def units():
+    return units_for(tiny())
+
+
+@pytest.fixture(scope="module")
+def es_state(units):
     """A state at the start of section 1's ES phase (alpha = 0.75), after the real PPO phases before it."""
-    state = ec.init()
+    state = units.init()
     while not (int(state.section) == 1 and int(state.phase) == ES_PHASE):
-        state, _, _ = ec.advance(state)
+        state, _, _ = step(units, state)
     return state
 
 
 def test_alpha_schedule():
-    ec8 = EvoControl.from_config(tiny("es.sections=8"))
-    assert [float(ec8.alpha_for_section(k)) for k in range(8)] == pytest.approx([1 - k / 8 for k in range(8)])
-    assert ec8.final_alpha() == pytest.approx(1 / 8)
-    none = EvoControl.from_config(tiny("es.anneal=none"))
-    assert float(none.alpha_for_section(0)) == 0.0 and none.final_alpha() == 0.0
-    assert float(EvoControl.from_config(tiny("method=pd_position")).alpha_for_section(0)) == 1.0
+    def schedule(*overrides):
+        return Schedule.from_config(tiny(*overrides), 16, 96)
+
+    ec8 = schedule("es.sections=8")
+    assert [float(ec8.alpha(k)) for k in range(8)] == pytest.approx([1 - k / 8 for k in range(8)])
+    assert ec8.alphas == pytest.approx([1 - k / 8 for k in range(8)])
+    assert ec8.final_alpha == pytest.approx(1 / 8)
+    none = schedule("es.anneal=none")
+    assert float(none.alpha(0)) == 0.0 and none.final_alpha == 0.0
+    assert float(schedule("method=pd_position").alpha(0)) == 1.0
 
 
-def test_state_machine_follows_the_schedule(ec):
+def test_state_machine_follows_the_schedule(units):
     seen = []
-    state = ec.run(on_unit=lambda s, kind, m: seen.append((int(s.section), kind, float(s.alpha))))
+    state = run_to_end(units, on_unit=lambda s, kind, m: seen.append((int(s.section), kind, float(s.alpha))))
     assert int(state.phase) == DONE
-    K, N, G = ec.sections, ec.updates_per_section, ec.generations
+    schedule = units.ec.schedule
+    K, N, G = schedule.sections, schedule.updates_per_section, schedule.generations
     for k in range(K):
         kinds = [kind for (sec, kind, _) in seen if sec == k and kind in ("ppo", "es")]
         alphas = [a for (sec, kind, a) in seen if sec == k and kind in ("ppo", "es")]
         assert alphas == pytest.approx([1 - k / K] * len(alphas))
         # Section 0 runs at alpha = 1: its generations are skipped (fitness cannot depend on beta_NN).
         assert kinds == ["ppo"] * N + (["es"] * G if k > 0 else [])
-    assert float(state.alpha) == pytest.approx(ec.final_alpha())
-    assert ec.progress(state)["units_done"] == ec.units_total
+    assert float(state.alpha) == pytest.approx(schedule.final_alpha)
+    assert read_progress(schedule, state)[0]["units_done"] == schedule.units_total
 
 
-def test_fitness_is_identical_however_the_population_is_sliced(ec, es_state):
-    inputs = ec.es_inputs(es_state)
-    P = ec.cfg.es.pop_size
-    one = ec.evaluate_slice(inputs, 0, P)
-    two = np.concatenate([ec.evaluate_slice(inputs, 0, 3), ec.evaluate_slice(inputs, 3, P - 3)])
-    three = np.concatenate([ec.evaluate_slice(inputs, 0, 1), ec.evaluate_slice(inputs, 1, 5), ec.evaluate_slice(inputs, 6, P - 6)])
+def test_fitness_is_identical_however_the_population_is_sliced(units, es_state):
+    ec = units
+    inputs = units.es_inputs(es_state)
+    P = units.ec.cfg.es.pop_size
+    one = ec.slice_fitness(inputs, 0, P)
+    two = np.concatenate([ec.slice_fitness(inputs, 0, 3), ec.slice_fitness(inputs, 3, P - 3)])
+    three = np.concatenate([ec.slice_fitness(inputs, 0, 1), ec.slice_fitness(inputs, 1, 5), ec.slice_fitness(inputs, 6, P - 6)])
     assert np.isfinite(one).all() and np.ptp(one) > 0
     assert np.array_equal(one, two) and np.array_equal(one, three)
-    updates = [ec._tell(es_state, jnp.asarray(f))[0] for f in (one, two, three)]
+    updates = [units.tell(es_state, jnp.asarray(f))[0] for f in (one, two, three)]
     for u in updates[1:]:
         for a, b in zip(jax.tree_util.tree_leaves(updates[0].pgpe), jax.tree_util.tree_leaves(u.pgpe)):
             assert np.array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_member_fitness_is_a_pure_function_of_its_index(ec, es_state):
+def test_member_fitness_is_a_pure_function_of_its_index(units, es_state):
     """Member i's fitness depends on (run key, section, generation, i) only: evaluate it alone and in a batch."""
+    ec = units
     inputs = ec.es_inputs(es_state)
-    full = ec.evaluate_slice(inputs, 0, ec.cfg.es.pop_size)
-    assert ec.evaluate_slice(inputs, 5, 1)[0] == full[5]
+    full = ec.slice_fitness(inputs, 0, ec.ec.cfg.es.pop_size)
+    assert ec.slice_fitness(inputs, 5, 1)[0] == full[5]
 
 
-def test_at_alpha_one_beta_nn_cannot_change_the_rollout(ec, es_state):
+def test_at_alpha_one_beta_nn_cannot_change_the_rollout(units, es_state):
+    ec = units
     inputs = dict(ec.es_inputs(es_state), alpha=np.float32(1.0))
-    fitness = ec.evaluate_slice(inputs, 0, ec.cfg.es.pop_size)
+    fitness = ec.slice_fitness(inputs, 0, ec.ec.cfg.es.pop_size)
     assert np.all(fitness == fitness[0]), fitness
-    at_075 = ec.evaluate_slice(ec.es_inputs(es_state), 0, ec.cfg.es.pop_size)
+    at_075 = ec.slice_fitness(ec.es_inputs(es_state), 0, ec.ec.cfg.es.pop_size)
     assert np.ptp(at_075) > 0
 
 
 def test_pick_best_takes_the_best_member_and_center_the_centre():
-    best_ec = EvoControl.from_config(tiny("es.sections=2"))
-    center_ec = EvoControl.from_config(tiny("es.sections=2", "es.pick=center"))
+    best_ec = units_for(tiny("es.sections=2"))
+    center_ec = units_for(tiny("es.sections=2", "es.pick=center"))
     for ec_, pick in ((best_ec, "best"), (center_ec, "center")):
         state = ec_.init()
         while int(state.phase) != DONE:
             before_end = state
-            state, kind, _ = ec_.advance(state)
+            state, kind, _ = step(ec_, state)
         expected = before_end.section_best if pick == "best" else before_end.pgpe.center
         assert np.array_equal(np.asarray(state.beta_flat), np.asarray(expected))
-    assert not np.array_equal(np.asarray(best_ec.run().beta_flat), np.asarray(center_ec.run().beta_flat))
+    assert not np.array_equal(np.asarray(run_to_end(best_ec).beta_flat), np.asarray(run_to_end(center_ec).beta_flat))
 
 
 def test_evolution_raises_mean_fitness():
@@ -103,9 +117,9 @@ def test_evolution_raises_mean_fitness():
     The fixed-goal episodes (appendix I.1's setup) make every generation score the same episode, so the change
     in mean fitness is the population's doing, not a luckier draw of goals (with random goals and 2 rollouts a
     generation's mean moves by +-2 from the episodes alone)."""
-    ec = EvoControl.from_config(tiny("es.sections=2", "es.generations=12", "seed=1", "env_options.fixed_goal=true"))
+    units = units_for(tiny("es.sections=2", "es.generations=12", "seed=1", "env_options.fixed_goal=true"))
     fitness = []
-    ec.run(on_unit=lambda s, kind, m: fitness.append(float(m["fitness_mean"])) if kind == "es" else None)
+    run_to_end(units, on_unit=lambda s, kind, m: fitness.append(float(m["fitness_mean"])) if kind == "es" else None)
     assert len(fitness) == 12
     first, last = np.mean(fitness[:3]), np.mean(fitness[-3:])
     print(f"mean fitness: first generations {first:.3f}, last {last:.3f}")
@@ -114,22 +128,23 @@ def test_evolution_raises_mean_fitness():
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_every_variant_runs_one_generation(variant):
-    ec = EvoControl.from_config(tiny(f"variant={variant}"))
+    units = units_for(tiny(f"variant={variant}"))
+    ec = units.ec
     # Jump straight to section 1's ES phase (alpha = 0.75): PPO is not what this test is about. rho's state does not
     # depend on the variant, so the shared tiny state is reused with this variant's beta_NN (saves a compile each).
     flat = ec.bilevel.beta.init_flat(jax.random.PRNGKey(2))
-    base = EvoControl.from_config(tiny()).init()
-    state = base.replace(section=jnp.int32(1), alpha=ec.alpha_for_section(1), beta_flat=flat, section_best=flat,
+    base = units_for(tiny()).init()
+    state = base.replace(section=jnp.int32(1), alpha=ec.schedule.alpha(1), beta_flat=flat, section_best=flat,
                          pgpe=pgpe.init(flat, ec.pgpe_cfg))
-    state = ec._to_es_jit(state)
-    state, kind, metrics = ec.advance(state)
+    state = units.start_es(state)
+    state, kind, metrics = step(units, state)
     assert kind == "es" and int(state.step) == 1
     assert np.isfinite(float(metrics["fitness_mean"])) and int(metrics["num_nonfinite"]) == 0
     assert not np.array_equal(np.asarray(state.pgpe.center), np.asarray(flat))
     assert state.beta_flat.shape == (ec.num_params,) and ec.num_params > 0
 
 
-def test_generation_key_layout(ec, es_state):
-    k = ec.gen_key(es_state)
+def test_generation_key_layout(units, es_state):
+    k = units.ec.generation_key(es_state)
     expected = pgpe.generation_key(jax.random.fold_in(es_state.run_key, 3), 1, 0)
     assert np.array_equal(np.asarray(k), np.asarray(expected))

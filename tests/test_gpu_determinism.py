@@ -6,7 +6,6 @@ Every environment in the registry is checked here too; one that fails needs that
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -17,7 +16,7 @@ from scatter_order import scatter_adds
 
 from evoctl.config import load_config
 from evoctl.envs import ENV_NAMES, SUITE, build_env
-from evoctl.learn.evocontrol import _from_config_json
+from evoctl.runtime.units import units_for
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
 
@@ -44,16 +43,16 @@ def test_the_check_tells_order_dependent_scatter_adds_from_safe_ones():
 @pytest.mark.parametrize("env", ["reacher1d", "safety_reacher"])
 def test_no_unit_of_a_run_sums_in_an_order_a_gpu_could_change(env):
     cfg = load_config(TINY, [f"env={env}"])
-    ec = _from_config_json(json.dumps(cfg.model_dump(mode="json")))
-    state = ec.state_shapes()
-    es = jax.eval_shape(ec._es_arrays, state)
+    u = units_for(cfg)
+    state = u.state_shapes()
+    es = jax.eval_shape(u.ec.es_inputs, state)
     units = {
-        "ppo_episode_starts": (ec._ppo_starts, (state,)),
-        "ppo_update": (ec._ppo_step, (state, jax.eval_shape(ec._ppo_starts.jitted, state))),
-        "evaluate_chunk": (ec._evaluate_chunk, (es["center"], es["std"], es["gen_key"],
-                                                np.arange(ec.chunk_size, dtype=np.int32), es["rho_params"],
-                                                es["alpha"])),
-        "tell": (ec._tell, (state, jnp.zeros(cfg.es.pop_size))),
+        "ppo_episode_starts": (u.ppo_episode_starts, (state,)),
+        "ppo_update": (u.ppo_step, (state, jax.eval_shape(u.ppo_episode_starts.jitted, state))),
+        "evaluate_chunk": (u.evaluate_chunk, (es["center"], es["std"], es["gen_key"],
+                                              np.arange(u.ec.chunk_size, dtype=np.int32), es["rho_params"],
+                                              es["alpha"])),
+        "tell": (u.tell, (state, jnp.zeros(cfg.es.pop_size))),
     }
     for name, (unit, args) in units.items():
         found = scatter_adds(unit.jitted, *args)

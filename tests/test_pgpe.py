@@ -38,6 +38,27 @@ def _run_pgpe(cfg, num_generations):
 # 1. Optimisation ---------------------------------------------------------------
 
 
+def random_search(fitness_fn, center, cfg, run_key, num_generations, section=0):
+    """Random search at PGPE's budget (pop_size * num_generations evaluations): samples around the fixed initial
+    `center` with `init_std` through the same keyed sampler and keeps the best. Returns (best_params, best_fitness)."""
+    center = jnp.asarray(center, dtype=jnp.float32)
+    std = jnp.full(center.shape, cfg.init_std, dtype=center.dtype)
+    indices = jnp.arange(cfg.pop_size, dtype=jnp.int32)
+
+    def step(carry, g):
+        best_x, best_f = carry
+        pop = pgpe.member_params(center, std, pgpe.generation_key(run_key, section, g), indices, cfg.pop_size)
+        f = fitness_fn(pop)
+        f = jnp.where(jnp.isfinite(f), f, -jnp.inf)
+        i = jnp.argmax(f)
+        better = f[i] > best_f
+        return (jnp.where(better, pop[i], best_x), jnp.where(better, f[i], best_f)), None
+
+    init_carry = (center, jnp.array(-jnp.inf, dtype=jnp.float32))
+    (best_x, best_f), _ = jax.lax.scan(step, init_carry, jnp.arange(num_generations))
+    return best_x, best_f
+
+
 def test_pgpe_maximises_sphere_and_beats_random_search():
     gens = 300
     state, metrics = _run_pgpe(CFG, gens)
@@ -46,7 +67,7 @@ def test_pgpe_maximises_sphere_and_beats_random_search():
     best_f = float(state.best_fitness)
 
     rs_x, rs_f = jax.jit(
-        lambda: pgpe.random_search(sphere, jnp.ones(D), CFG, RUN_KEY, gens, section=1)
+        lambda: random_search(sphere, jnp.ones(D), CFG, RUN_KEY, gens, section=1)
     )()
     rs_f = float(rs_f)
 

@@ -86,7 +86,7 @@ def setup():
     cfg = from_dict({"method": "pd_position", "ppo": PPO_SMALL})
     bilevel = build_bilevel(cfg)
     env = HighLevelEnv(bilevel)
-    ppo = P.make_ppo(cfg.ppo, env)
+    ppo = P.PPO(cfg.ppo, env)
     return {
         "bilevel": bilevel,
         "env": env,
@@ -125,7 +125,7 @@ def test_an_ended_episode_goes_on_from_a_fresh_one_drawn_with_the_envs_own_key(s
 
 
 def _run(setup, seed, num_updates):
-    state = setup["init"](jax.random.PRNGKey(seed), setup["beta"])
+    state = setup["init"](jax.random.PRNGKey(seed))
     metrics = None
     for _ in range(num_updates):
         state, metrics = setup["update"](state, setup["beta"])
@@ -203,7 +203,11 @@ def test_same_seed_is_bitwise_identical_and_seeds_differ(short_runs):
 
 def test_train_vmaps_over_seeds(setup, short_runs):
     ppo, beta = setup["ppo"], setup["beta"]
-    train = jax.jit(jax.vmap(ppo.train, in_axes=(0, None, None)), static_argnums=2)
+    def train(key, beta, num_updates):
+        """init, then `num_updates` updates in one lax.scan (PureJaxRL's make_train, vmapped over seeds below)."""
+        return jax.lax.scan(lambda s, _: ppo.update(s, beta), ppo.init(key), None, length=num_updates)
+
+    train = jax.jit(jax.vmap(train, in_axes=(0, None, None)), static_argnums=2)
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
     state, metrics = train(keys, beta, 2)
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from flax import struct
 
-from evoctl.learn import aot, programs
-from evoctl.learn.aot import BackgroundCompiled
-from evoctl.learn.programs import ProgramCache
+from evoctl.runtime import compile as aot, programs
+from evoctl.runtime.compile import BackgroundCompiled
+from evoctl.runtime.programs import ProgramCache
 
 
 @struct.dataclass
@@ -121,6 +121,7 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
     from evoctl.control.methods import build_bilevel
     from evoctl.learn import ppo
     from evoctl.learn.evocontrol import EvoControl
+    from evoctl.runtime.units import Units
 
     traced = []
     for cls, name in ((ppo.PPO, "update"), (ppo.PPO, "episode_starts"), (BiLevel, "episode_return")):
@@ -129,23 +130,24 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
 
     cfg = load_config("configs/tiny.yaml")
 
-    def run_units(ec):
-        ec.compile_in_background()
-        state = ec.init()
-        state, ppo_metrics = ec._ppo_update(state)
-        es_state = ec._to_es_jit(state.replace(alpha=jnp.float32(0.5)))
-        fitness = ec.evaluate_slice(ec.es_inputs(es_state), 0, cfg.es.pop_size)
-        told, tell_metrics = ec._tell(es_state, jnp.asarray(fitness))
-        ec.wait_for_compiles()
+    def run_units(u):
+        u.compile_in_background()
+        state = u.init()
+        state, ppo_metrics = u.ppo_update(state)
+        es_state = u.start_es(state.replace(alpha=jnp.float32(0.5)))
+        fitness = u.slice_fitness(u.es_inputs(es_state), 0, cfg.es.pop_size)
+        told, tell_metrics = u.tell(es_state, jnp.asarray(fitness))
+        u.wait_for_compiles()
         return state, ppo_metrics, fitness, told, tell_metrics
 
-    first = run_units(EvoControl(cfg, build_bilevel(cfg)))
+    first = run_units(Units(EvoControl.from_config(cfg, build_bilevel(cfg))))
     assert {"update", "episode_starts", "episode_return"} <= set(traced)
     traced.clear()
-    second_ec = EvoControl(cfg, build_bilevel(cfg))
-    second = run_units(second_ec)
+    second_units = Units(EvoControl.from_config(cfg, build_bilevel(cfg)))
+    second = run_units(second_units)
     assert traced == [], "nothing of the units was traced in the warm process"
-    units = second_ec._init_jit, second_ec._ppo_starts, second_ec._ppo_step, second_ec._evaluate_chunk, second_ec._tell
+    u = second_units
+    units = u.init, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
     assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
     assert same_bits(first, second)
     assert np.unique(np.asarray(first[2])).size > 1, "members differ at alpha = 0.5: a real generation was compared"

@@ -27,23 +27,25 @@ from ray.cluster_utils import Cluster
 
 from evoctl.config import ConfigError, load_config
 from evoctl.io.metrics import read_metrics
-from evoctl.learn.evocontrol import EvoControl
+from evoctl.runtime.environment import actor_env
+from evoctl.runtime.units import units_for
 from evoctl.service import driver
-from evoctl.service.driver import RayService
-from evoctl.service.launch import ServiceError, evaluator_for, parse_workers
+from evoctl.cli import executor_for
+from evoctl.config import workers_setting
+from evoctl.service.driver import RayExecutor
+from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner, learner_options
 from evoctl.service.workers import (
     WORKER_GPUS,
     ESWorkerPool,
     NoWorkersError,
     WorkerPlan,
-    actor_env,
     alive_nodes,
     plan_slices,
     plan_workers,
     worker_options,
 )
-from evoctl.training import Run
+from evoctl.training import InProcessExecutor, Run
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -147,10 +149,12 @@ def test_slices_cover_the_population_in_whole_chunks(pop, chunk):
 
 
 def test_workers_flag_and_actor_env(monkeypatch):
-    assert parse_workers(None) is None and parse_workers("auto") == "auto" and parse_workers("3") == 3
-    for bad in ("0", "-2", "two", "1.5"):
+    assert workers_setting("auto") == "auto" and workers_setting("3") == 3 and workers_setting(2) == 2
+    for bad in ("0", "-2", "two", "1.5", 0, True):
         with pytest.raises(ConfigError, match="--workers"):
-            parse_workers(bad)
+            workers_setting(bad, "--workers")
+        with pytest.raises(ConfigError, match="service.workers"):
+            load_config(TINY, [f"service.workers={bad}"])
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_exclude_nondeterministic_ops=true")  # a user's choice
     cpu, gpu = actor_env(gpu=False), actor_env(gpu=True)
     assert cpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == gpu["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
@@ -203,9 +207,9 @@ def test_in_process_when_asked_or_without_an_es_phase(cfg):
         workers = address = None
         in_process = True
 
-    assert evaluator_for(cfg, Args)[:2] == (None, None)
+    assert isinstance(executor_for(cfg, Args), InProcessExecutor)
     Args.in_process = False
-    assert evaluator_for(load_config(TINY, ["method=pd_position"]), Args)[:2] == (None, None)
+    assert isinstance(executor_for(load_config(TINY, ["method=pd_position"]), Args), InProcessExecutor)
 
 
 # --- runs on the fake cluster -----------------------------------------------------------------------------------
@@ -270,9 +274,9 @@ def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
             assert pool.wait_ready(3, READY_S) == 3
             first, *others = sorted(pool.worker_info(), key=lambda w: w["started_unix"])
             assert all(w["started_unix"] >= first["ready_unix"] for w in others), (first, others)
-            ec = EvoControl.from_config(cfg)
-            inputs = ec.es_inputs(ec._to_es_jit(ec.init()))
-            assert np.array_equal(pool.evaluate(inputs), ec.evaluate_slice(inputs, 0, cfg.es.pop_size))
+            units = units_for(cfg)
+            inputs = units.es_inputs(units.start_es(units.init()))
+            assert np.array_equal(pool.evaluate(inputs), units.slice_fitness(inputs, 0, cfg.es.pop_size))
             assert pool.metrics()["workers"] == 3
         finally:
             pool.close()
@@ -280,12 +284,12 @@ def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
 
 def test_one_two_three_workers_give_the_in_process_bits(cfg, reference, cluster, pool, learner, tmp_path):
     _, nodes = cluster
-    service = RayService(pool, learner)
+    service = RayExecutor(pool, learner)
     for n in (1, 2, 3):
         pool.scale(n)
         assert pool.wait_ready(n, READY_S) == n
         run = Run.create(tmp_path / f"w{n}", cfg)
-        assert_same_bits(final_params(service.train(run)), reference)
+        assert_same_bits(final_params(run.train(executor=service)), reference)
         assert es_metric(run.dir, "workers") == [n] * 6  # 3 evolving sections x 2 generations, all n used
         assert es_metric(run.dir, "bytes_from_workers") == [4.0 * cfg.es.pop_size] * 6  # float32 fitness only
         assert min(es_metric(run.dir, "bytes_to_workers")) > 0
@@ -297,11 +301,17 @@ def test_killed_and_hung_workers_change_nothing(cfg, reference, pool, learner, t
     pool.scale(3)
     assert pool.wait_ready(3, READY_S) == 3
     pool.worker_timeout_s = 5.0
-    lost, generation, victims = pool.lost, 0, []
+    lost, victims = pool.lost, []
 
-    def evaluate(inputs):
-        nonlocal generation
-        generation += 1
+    class Faulty(RayExecutor):
+        def evaluate(self, state):
+            fault(generation=len(seen) + 1)
+            seen.append(state)
+            return super().evaluate(state)
+
+    seen = []
+
+    def fault(generation):
         pid = pool.worker_info()[0]["pid"]
         if generation == 2:
             # SIGKILL mid-generation: stopped first, its slice cannot finish before the kill lands.
@@ -311,11 +321,10 @@ def test_killed_and_hung_workers_change_nothing(cfg, reference, pool, learner, t
         elif generation == 4:
             os.kill(pid, signal.SIGSTOP)  # hangs, and is never resumed: the pool gives up after 5 s
             victims.append(pid)
-        return pool.evaluate(inputs)
 
     try:
         run = Run.create(tmp_path / "faults", cfg)
-        state = run.train(evaluate=evaluate, ppo_update=learner.update, extra_metrics=pool.metrics)
+        state = run.train(executor=Faulty(pool, learner))
     finally:
         pool.worker_timeout_s = cfg.service.worker_timeout_s
     assert_same_bits(final_params(state), reference)
@@ -332,14 +341,14 @@ def test_no_worker_is_one_clear_error_and_the_checkpoint_stays(cfg, cluster, tmp
     try:
         run = Run.create(tmp_path / "starved", cfg)
         with pytest.raises(NoWorkersError) as err:
-            run.train(evaluate=starved.evaluate)
+            run.train(executor=RayExecutor(starved))
     finally:
         starved.close()
     message = str(err.value)
     assert "\n" not in message and "service.no_worker_timeout_s" in message and "checkpoint is intact" in message
     reopened, state, warnings = Run.open(run.dir)
     assert not warnings
-    info = reopened.ec.progress(state)
+    info = reopened.progress(state)
     assert (info["section"], info["phase"], info["step"]) == (1, "es", 0)  # the unit before the failed generation
 
 
@@ -350,15 +359,16 @@ def test_a_lost_node_changes_nothing_and_a_new_node_is_used(cfg, reference, clus
     victim = next(n for n in nodes if n.node_id in {w["node_id"] for w in pool.worker_info()})
     lost, generation = pool.lost, 0
 
-    def evaluate(inputs):
-        nonlocal generation
-        generation += 1
-        if generation == 2:
-            c.remove_node(victim)
-        return pool.evaluate(inputs)
+    class LosingANode(RayExecutor):
+        def evaluate(self, state):
+            nonlocal generation
+            generation += 1
+            if generation == 2:
+                c.remove_node(victim)
+            return super().evaluate(state)
 
     run = Run.create(tmp_path / "lost-node", cfg)
-    state = run.train(evaluate=evaluate, ppo_update=learner.update, extra_metrics=pool.metrics)
+    state = run.train(executor=LosingANode(pool, learner))
     assert_same_bits(final_params(state), reference)
     assert pool.lost > lost
 
@@ -366,9 +376,9 @@ def test_a_lost_node_changes_nothing_and_a_new_node_is_used(cfg, reference, clus
     joined = c.add_node(num_cpus=2)
     c.wait_for_nodes()
     assert pool.wait_ready(timeout_s=READY_S) == 3
-    ec = EvoControl.from_config(cfg)
-    inputs = ec.es_inputs(state)
-    assert np.array_equal(pool.evaluate(inputs), ec.evaluate_slice(inputs, 0, cfg.es.pop_size))
+    units = units_for(cfg)
+    inputs = units.es_inputs(state)
+    assert np.array_equal(pool.evaluate(inputs), units.slice_fitness(inputs, 0, cfg.es.pop_size))
     assert pool.metrics()["workers"] == 3
     assert joined.node_id in {w["node_id"] for w in pool.worker_info()}
 
@@ -439,5 +449,5 @@ def test_ray_job_submit_runs_a_training_run(cfg, reference, tmp_path):
         _kill_processes_mentioning(str(temp), f":{gcs} ", f"--port={client} ")
         shutil.rmtree(temp, ignore_errors=True)
     run, state, warnings = Run.open(run_dir)
-    assert state is not None and not warnings and run.ec.progress(state)["phase"] == "done"
+    assert state is not None and not warnings and run.progress(state)["phase"] == "done"
     assert_same_bits(final_params(state), reference)

@@ -11,11 +11,11 @@ import ray
 
 from evoctl.config import load_config
 from evoctl.io.metrics import read_metrics
-from evoctl.learn.evocontrol import EvoControl
-from evoctl.service.driver import RayService
+from evoctl.runtime.units import units_for
+from evoctl.service.driver import RayExecutor
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
-from evoctl.training import Run
+from evoctl.training import Run, run_to_end
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -49,9 +49,7 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def reference(cfg):
-    ec = EvoControl.from_config(cfg)
-    state = ec.run()
-    return state
+    return run_to_end(units_for(cfg))
 
 
 def test_kill_and_resume_equals_uninterrupted(cfg, reference, tmp_path):
@@ -80,7 +78,7 @@ def test_ray_workers_give_the_in_process_bits(cfg, reference, tmp_path):
         learner = RemoteLearner(cfg, gpu=False)
         try:
             assert pool.wait_ready(2, READY_S) == 2
-            final = RayService(pool, learner).train(Run.create(tmp_path / "ray", cfg))
+            final = Run.create(tmp_path / "ray", cfg).train(executor=RayExecutor(pool, learner))
         finally:
             pool.close()
             learner.close()

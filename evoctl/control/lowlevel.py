@@ -2,7 +2,8 @@
 
 beta_NN is a deterministic 3 x 256 tanh MLP. Its parameters travel as one flat float32 vector (what PGPE
 evolves); `BetaNet.unravel` turns the vector back into flax parameters, once per episode or high-level step
-(slicing a population's vectors at every low-level step cost 14 % of an ES generation on an H100).
+(slicing a population's vectors at every low-level step is a measurable share of an ES generation:
+docs/performance.md).
 
 Observation pieces, per Table 2 (n joints, all at the current low-level step):
   s    the environment observation         a    the decoded high-level target (pd.decode)

@@ -87,8 +87,8 @@ class _JnpWithoutCopy:
 @contextlib.contextmanager
 def loading_without_copies():
     """brax's `mjcf.load_model` ends with `jax.tree.map(jnp.array, sys)`, and `jnp.array` of a leaf that is already a
-    jax.Array (all of MJX's model) compiles a copy program for each distinct shape and dtype: 46 compiles in every
-    process that builds an environment, 1.7 s of an H200 host's start (0.7 s on a 2-core CPU). Inside this context
+    jax.Array (all of MJX's model) compiles a copy program for each distinct shape and dtype, in every process that
+    builds an environment (seconds of a start: docs/performance.md). Inside this context
     it uses `jnp.asarray`, which gives the same arrays (values, dtypes, weak types) without copying; jp.array is
     mjcf's only use of jax.numpy."""
     real = mjcf.jp

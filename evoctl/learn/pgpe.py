@@ -18,7 +18,7 @@ Conventions:
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,11 @@ class PGPEConfig(NamedTuple):
     std_lr: float = 0.1
     init_std: float = 0.1
     std_max_change: float = 0.2
+
+    @classmethod
+    def from_es(cls, es) -> "PGPEConfig":
+        """From the config's `es` section (evoctl.config.ESConfig)."""
+        return cls(es.pop_size, es.center_lr, es.std_lr, es.init_std, es.std_max_change)
 
 
 @struct.dataclass
@@ -240,42 +245,3 @@ def tell(
         "generation": state.generation,
     }
     return new_state, metrics
-
-
-# --------------------------------------------------------------------------
-# Baseline
-# --------------------------------------------------------------------------
-
-
-def random_search(
-    fitness_fn: Callable[[jax.Array], jax.Array],
-    center: jax.Array,
-    cfg: PGPEConfig,
-    run_key: jax.Array,
-    num_generations: int,
-    section: int = 0,
-) -> tuple[jax.Array, jax.Array]:
-    """Random-search baseline at PGPE's budget (pop_size * num_generations evals).
-
-    Samples around the fixed initial ``center`` with ``init_std`` (same keyed
-    sampler) and keeps the best.  ``fitness_fn``: (N, D) -> (N,), maximised.
-    Returns (best_params, best_fitness).
-    """
-    center = jnp.asarray(center, dtype=jnp.float32)
-    std = jnp.full(center.shape, cfg.init_std, dtype=center.dtype)
-    indices = jnp.arange(cfg.pop_size, dtype=jnp.int32)
-
-    def step(carry, g):
-        best_x, best_f = carry
-        pop = member_params(
-            center, std, generation_key(run_key, section, g), indices, cfg.pop_size
-        )
-        f = fitness_fn(pop)
-        f = jnp.where(jnp.isfinite(f), f, -jnp.inf)
-        i = jnp.argmax(f)
-        better = f[i] > best_f
-        return (jnp.where(better, pop[i], best_x), jnp.where(better, f[i], best_f)), None
-
-    init_carry = (center, jnp.array(-jnp.inf, dtype=jnp.float32))
-    (best_x, best_f), _ = jax.lax.scan(step, init_carry, jnp.arange(num_generations))
-    return best_x, best_f

@@ -185,9 +185,8 @@ class PPO:
         return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(c.lr, eps=1e-5))
 
     # --- init ------------------------------------------------------------------------------------------------
-    def init(self, key: jax.Array, beta: BetaParams) -> PPOState:
-        """Fresh parameters and num_envs freshly reset envs. `beta` is unused here (kept for a uniform API)."""
-        del beta
+    def init(self, key: jax.Array) -> PPOState:
+        """Fresh parameters and num_envs freshly reset envs."""
         k_params, k_env, k_run = jax.random.split(key, 3)
         params = self.network.init(k_params, jnp.zeros((self.env.observation_size,), jnp.float32))
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
@@ -207,7 +206,7 @@ class PPO:
     # --- rollout ---------------------------------------------------------------------------------------------
     def episode_starts(self, state: PPOState):
         """Where each env goes on if its episode ends at a step of the next rollout: (num_steps, num_envs, ...).
-        One flat vmap of the reset over all of them (a nested one compiled 1.5 s longer on a CPU)."""
+        One flat vmap of the reset over all of them (a nested one compiles more slowly)."""
         steps, envs = self.cfg.num_steps, self.cfg.num_envs
         keys = jax.vmap(self.env.episode_keys, in_axes=(0, None))(state.env_state.key, steps)  # (envs, steps, 2)
         starts = jax.vmap(self.env.bilevel.init)(jnp.swapaxes(keys, 0, 1).reshape(steps * envs, -1))
@@ -327,12 +326,6 @@ class PPO:
         state = state.replace(params=params, opt_state=opt_state, key=key, update_step=update_step)
         return state, metrics
 
-    def train(self, key: jax.Array, beta: BetaParams, num_updates: int):
-        """init, then `num_updates` updates in one lax.scan. Returns (state, metrics stacked over updates).
-        vmaps over keys: `jax.vmap(ppo.train, in_axes=(0, None, None))` (num_updates stays a Python int)."""
-        state = self.init(key, beta)
-        return jax.lax.scan(lambda s, _: self.update(s, beta), state, None, length=num_updates)
-
     # --- acting ----------------------------------------------------------------------------------------------
     @staticmethod
     def policy_params(state: PPOState):
@@ -353,6 +346,3 @@ class PPO:
 
         return act
 
-
-def make_ppo(cfg: PPOConfig, env: HighLevelEnv) -> PPO:
-    return PPO(cfg, env)

@@ -1,8 +1,9 @@
-"""The driver: joins (or starts) Ray and runs a training run's state machine with the work done by actors.
+"""The Ray executor: joins (or starts) Ray, and runs a training run's heavy units on actors.
 
-The EvoControl state machine itself runs here, through `Run.train`, exactly as in-process; only two of its units
-are plugged in: `evaluate` (a generation's population, by the ES worker pool) and `ppo_update` (by the PPO
-learner). Checkpoints and metrics are written by the driver, so losing any actor loses no state.
+The state machine itself runs in the driver, through `Run.train`, exactly as in-process; this executor
+(evoctl.training.executor's protocol) does its two kinds of heavy work: a generation's population on the ES worker
+pool, and PPO updates on the learner. Checkpoints and metrics are written by the driver, so losing any actor loses
+no state.
 
 Ray: `--address`, else `service.address`, else RAY_ADDRESS joins that cluster (under `ray job submit` RAY_ADDRESS
 is set); otherwise a local Ray sized to this machine starts, its dashboard bound to `service.dashboard_host`
@@ -17,9 +18,11 @@ import warnings
 
 import ray
 
-from evoctl.service.launch import ServiceError
+from evoctl.runtime.units import units_for
+from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
+from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT
 
 
 def resolve_address(cfg, address: str | None = None) -> str | None:
@@ -59,33 +62,34 @@ def connect(cfg, address: str | None = None) -> bool:
     return True
 
 
-class RayService:
-    """The hooks `Run.train` takes: call it to evaluate a generation, `ppo_update` for a PPO update (None: the
-    driver runs PPO), `extra_metrics` for the pool's numbers of the last generation."""
+class RayExecutor:
+    """ES generations on the worker pool; PPO updates on the learner actor (without one, in the driver)."""
 
     def __init__(self, pool: ESWorkerPool, learner: RemoteLearner | None = None, owns_ray: bool = False):
         self.pool = pool
         self.learner = learner
-        self.ppo_update = learner.update if learner is not None else None
+        self.units = units_for(pool.cfg)
+        self.local_units = frozenset() if learner is not None else frozenset({PPO_UNIT})
+        assert EVALUATE_UNIT not in self.local_units
         self._owns_ray = owns_ray
 
     @classmethod
-    def start(cls, cfg, workers=None, address: str | None = None, learner: bool = True) -> "RayService":
+    def start(cls, cfg, workers=None, address: str | None = None, learner: bool = True) -> "RayExecutor":
+        """Join or start Ray (`address`, else the config's), then start the workers (`workers`, default
+        `service.workers`) and the learner; both start compiling at once, in their own processes."""
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
-        # Both start compiling at once, in their own processes.
         pool = ESWorkerPool(cfg, workers)
         return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray)
 
-    def __call__(self, inputs: dict):
-        return self.pool.evaluate(inputs)
+    def evaluate(self, state):
+        return self.pool.evaluate(self.units.es_inputs(state))
 
-    def extra_metrics(self) -> dict:
+    def ppo_update(self, state):
+        return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)
+
+    def metrics(self) -> dict:
         return self.pool.metrics()
-
-    def train(self, run, state=None, progress=None):
-        return run.train(state, evaluate=self, ppo_update=self.ppo_update, extra_metrics=self.extra_metrics,
-                         progress=progress)
 
     def close(self) -> None:
         self.pool.close()

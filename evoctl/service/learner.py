@@ -1,5 +1,5 @@
-"""The PPO learner: an actor that runs the PPO phase's updates (`EvoControl._ppo_update`, the very function the
-in-process run calls) on the state it is sent, and sends the new state back. It holds nothing between calls, so it
+"""The PPO learner: an actor that runs the PPO phase's updates (`Units.ppo_update`, the very unit the in-process
+run calls) on the state it is sent, and sends the new state back. It holds nothing between calls, so it
 can be restarted, or the call retried, with the same bits; on a GPU cluster it is where the GPU work of PPO runs
 while the driver stays on a CPU.
 
@@ -12,10 +12,11 @@ from __future__ import annotations
 import jax
 import ray
 
-from evoctl.config import from_dict
-from evoctl.learn.evocontrol import EvoControl, EvoState
-from evoctl.service.launch import ServiceError
-from evoctl.service.workers import WORKER_GPUS, actor_env
+from evoctl.learn.evocontrol import EvoState
+from evoctl.runtime.environment import actor_env
+from evoctl.runtime.units import units_for
+from evoctl.service.errors import ServiceError
+from evoctl.service.workers import WORKER_GPUS
 
 
 def learner_options(gpu: bool) -> dict:
@@ -26,24 +27,24 @@ def learner_options(gpu: bool) -> dict:
 
 @ray.remote(max_restarts=3, max_task_retries=3)  # an update is a pure function of its input: retrying is safe
 class PPOLearner:
-    def __init__(self, cfg: dict):
-        self.ec = EvoControl.from_config(from_dict(cfg))
+    def __init__(self, cfg):
+        self.units = units_for(cfg)
         # Compile now, from shapes (or load the stored program): a learner that answers is ready to update.
-        for compiled in self.ec._ppo_update.compile_in_background(lambda: (self.ec.state_shapes(),)):
+        for compiled in self.units.ppo_update.compile_in_background(lambda: (self.units.state_shapes(),)):
             compiled.result()
 
     def update(self, state):
         """(state, metrics) after one PPO update; numpy in, numpy out (no jax.Array crosses the object store)."""
-        new_state, metrics = self.ec._ppo_update(jax.device_put(state))
+        new_state, metrics = self.units.ppo_update(jax.device_put(state))
         return jax.device_get((new_state, metrics))
 
 
 class RemoteLearner:
-    """The driver's side: `update(state)` has `EvoControl._ppo_update`'s signature, for `Run.train(ppo_update=...)`."""
+    """The driver's side: `update(state) -> (state, metrics)`, as `Units.ppo_update`."""
 
     def __init__(self, cfg, gpu: bool):
         self.timeout_s = cfg.service.worker_timeout_s
-        self.actor = PPOLearner.options(**learner_options(gpu)).remote(cfg.model_dump(mode="json"))
+        self.actor = PPOLearner.options(**learner_options(gpu)).remote(cfg)
 
     def update(self, state: EvoState):
         ref = self.actor.update.remote(jax.device_get(state))

@@ -1,6 +1,6 @@
 """ES workers (actors that evaluate slices of a generation's population) and the pool that farms them out.
 
-Per generation the pool puts `EvoControl.es_inputs(state)` in the object store once and hands every worker that
+Per generation the pool puts the generation's inputs (`Units.es_inputs`) in the object store once and hands every worker that
 same ref and the slice [start, start + count) it is to evaluate; a worker sends back only that slice's fitness.
 A member's fitness is a pure function of those inputs and its index (members go through in fixed-size chunks), so
 a slice can be rerun on any worker with the same bits. That is all the fault handling needs: a worker that dies or
@@ -20,9 +20,9 @@ import jax
 import numpy as np
 import ray
 
-from evoctl.config import ConfigError, from_dict
-from evoctl.learn.evocontrol import EvoControl
-from evoctl.service.launch import ServiceError
+from evoctl.runtime.environment import actor_env
+from evoctl.runtime.units import units_for
+from evoctl.service.errors import ServiceError
 
 SMALL_CLUSTER_CPUS = 4  # at most this many CPUs in all: leave one to the driver and the learner
 WORKER_GPUS = 0.75  # no two workers fit on one GPU, and the learner's share (1 - this) fits beside one
@@ -51,14 +51,13 @@ class WorkerPlan:
 def plan_workers(setting, nodes: list[dict]) -> WorkerPlan:
     """How many ES workers, and what each asks for, given the alive nodes' resources (`ray.nodes()[i]["Resources"]`).
 
-    `auto`: one per GPU if there are GPUs, else one per CPU, less one for the driver and learner on small clusters.
+    `auto`: one per GPU if there are GPUs, else one per CPU, less one for the driver and learner on small clusters;
+    a number (validated by the config: evoctl.config.workers_setting) is taken as it is.
     """
     gpus = sum(int(n.get("GPU", 0)) for n in nodes)
     cpus = sum(int(n.get("CPU", 0)) for n in nodes)
     per_gpu = WORKER_GPUS if gpus else 0.0
     if setting != "auto":
-        if not isinstance(setting, int) or setting < 1:
-            raise ConfigError(f"service.workers: expected a positive number or 'auto', got {setting!r}")
         return WorkerPlan(setting, 1.0, per_gpu)
     if gpus:
         return WorkerPlan(gpus, 1.0, per_gpu)
@@ -82,27 +81,6 @@ def plan_slices(pop_size: int, chunk: int, workers: int) -> list[tuple[int, int]
     return out
 
 
-def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
-    """Environment of a JAX actor's process.
-
-    Several JAX processes share a GPU or a host: no preallocation of GPU memory; on CPU, one Eigen thread per
-    process, so N actors on N cores do not spin N thread pools each; the driver's XLA flags, as the user set them,
-    so a worker compiles what the driver would; a worker that reserved no GPU runs JAX on the CPU even on a GPU
-    node (else it would take GPU memory Ray gave to others). The driver's persistent compilation cache, if any, is
-    shared, so workers on its host run the executable it compiled."""
-    flags = os.environ.get("XLA_FLAGS", "").split()  # the driver's
-    if not gpu and single_thread:
-        flags.append("--xla_cpu_multi_thread_eigen=false")
-    env = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false", "XLA_FLAGS": " ".join(flags)}
-    if not gpu:
-        env["JAX_PLATFORMS"] = "cpu"
-    cache = jax.config.jax_compilation_cache_dir
-    if cache:
-        env["JAX_COMPILATION_CACHE_DIR"] = cache
-        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
-    return env
-
-
 def worker_options(plan: WorkerPlan, env: dict[str, str]) -> dict:
     """An ES worker's Ray options: its plan's share of a CPU and a GPU, spread over the nodes."""
     return {"num_cpus": plan.num_cpus, "num_gpus": plan.num_gpus, "scheduling_strategy": "SPREAD",
@@ -121,13 +99,13 @@ def _one_line(err: BaseException) -> str:
 # --- the actor --------------------------------------------------------------------------------------------------
 @ray.remote(max_restarts=0)  # the pool replaces dead workers itself: a fresh actor, a fresh readiness signal
 class ESWorker:
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg):
         self.started_unix = time.time()
-        self.ec = EvoControl.from_config(from_dict(cfg))
+        self.units = units_for(cfg)
         # Compile now with inputs of the right shapes (the values do not matter): a worker that answers `info` is
         # ready to evaluate at full speed.
-        zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.ec.state_shapes())
-        self.ec.evaluate_slice(self.ec.es_inputs(zeros), 0, self.ec.chunk_size)
+        zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.units.state_shapes())
+        self.units.slice_fitness(self.units.es_inputs(zeros), 0, self.units.ec.chunk_size)
         self.ready_unix = time.time()
 
     def info(self) -> dict:
@@ -135,7 +113,7 @@ class ESWorker:
                 "started_unix": self.started_unix, "ready_unix": self.ready_unix}
 
     def evaluate(self, inputs: dict, start: int, count: int) -> np.ndarray:
-        return self.ec.evaluate_slice(inputs, start, count)
+        return self.units.slice_fitness(inputs, start, count)
 
 
 # --- the pool ---------------------------------------------------------------------------------------------------
@@ -161,7 +139,7 @@ class ESWorkerPool:
     """
 
     def __init__(self, cfg, workers=None, num_gpus: float | None = None):
-        self.cfg = cfg.model_dump(mode="json")
+        self.cfg = cfg
         self.pop_size, self.chunk = cfg.es.pop_size, cfg.es.chunk
         self.setting = cfg.service.workers if workers is None else workers
         self.worker_timeout_s = cfg.service.worker_timeout_s
@@ -172,7 +150,7 @@ class ESWorkerPool:
         self.env = actor_env(gpu=self.plan.num_gpus > 0)
         # GPU workers start one at a time until one is ready: the others then load its executable from the shared
         # compilation cache. Compiled apart, they could autotune to other kernels, and so give other fitness bits
-        # (benchmarks/results/NOTES.md, session 8); a CPU compile has no such choice.
+        # (docs/performance.md); a CPU compile has no such choice.
         self.one_compiles_first = self.plan.num_gpus > 0
         self.lost = 0  # workers lost over the pool's life
         self._workers: list[_Worker] = []

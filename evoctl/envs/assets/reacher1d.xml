@@ -2,17 +2,17 @@
      light diffuse given three components, sideE given a non-degenerate fromto (it was a zero-length capsule),
      root fromto given its sixth coordinate.
      Added: ls_iterations="4". MJX runs its line search as a fixed-length scan (no early exit under vmap), so the
-     default 50 iterations cost about half of every step on a GPU; this model's line search converges in at most
+     default 50 iterations dominate every step on a GPU (docs/performance.md); this model's line search converges in at most
      2, and trajectories with 4 are bitwise those with 50 (tests/test_envs.py checks it).
      Added: iterations="1". With more than one, MJX runs the solver as a while loop whose batched condition makes the
      GPU wait for the host after every iteration; the model's dofs are decoupled (diagonal mass matrix, one limit per
      dof), so the first Newton step with its exact line search is already the minimum, and trajectories with 1 are
      bitwise those with MuJoCo's default of 100 (tested too).
      Added: jacobian="sparse". At this size MJX would pick the dense mass matrix and factor it with a batched
-     Cholesky and two triangular solves every step (cuSOLVER on a GPU: 22 % of an ES generation's GPU time on an
-     H200); sparse, it uses plain array ops (MuJoCo itself always factors it sparse). A different rounding, not a
+     Cholesky and two triangular solves every step (cuSOLVER on a GPU: a large share of an ES generation's GPU
+     time); sparse, it uses plain array ops (MuJoCo itself always factors it sparse). A different rounding, not a
      different model: against MuJoCo's own float64 trajectories both deviate by at most 1.3e-4 rad over 32 bang-bang
-     episodes, and from each other by 4e-6 (tested). On an H200 a generation took 0.352 s instead of 0.417 s. -->
+     episodes, and from each other by 4e-6 (tested). -->
 <mujoco model="reacher_1d">
   <compiler angle="radian" inertiafromgeom="true"/>
   <default>

@@ -1,8 +1,8 @@
 """Compiling a run's units ahead of time, in background threads, so later units compile while earlier ones run.
 
 XLA compiles outside the GIL, so a thread that lowers and compiles the ES evaluation while the main thread runs the
-PPO phase takes that compile off the run's critical path (on a GPU host, tens of seconds of a cold start). Where a
-program cache is configured (evoctl.learn.programs), a unit's lowered program comes from disk and tracing is
+PPO phase takes that compile off the run's critical path (the longest compile of a cold start). Where a
+program cache is configured (evoctl.runtime.programs), a unit's lowered program comes from disk and tracing is
 skipped too.
 """
 
@@ -15,7 +15,7 @@ from typing import Callable
 
 import jax
 
-from evoctl.learn.programs import NotExportable, Program, ProgramCache, export_flat, rebuild
+from evoctl.runtime.programs import NotExportable, Program, ProgramCache, export_flat, rebuild
 
 
 def in_background(fn: Callable) -> Future:

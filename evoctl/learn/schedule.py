@@ -1,0 +1,116 @@
+"""Algorithm 2's sizes and alpha schedule for one config: how many sections, PPO updates and ES generations a
+run has, and where a (section, phase, step) stands in it. Host arithmetic, except `alpha`, which is traceable.
+
+Section k (0-based) is a PPO phase of `updates_per_section` updates, then an ES phase of `generations`
+generations; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J.4 ablation). At alpha = 1 fitness
+cannot depend on beta_NN, so those generations are skipped (`evolves`). The non-EvoControl methods have one
+PPO-only section (`random`: no update at all) and alpha = 1 (no network).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PPO_PHASE, ES_PHASE, DONE = 0, 1, 2
+PHASE_NAMES = {PPO_PHASE: "ppo", ES_PHASE: "es", DONE: "done"}
+PHASE_OF_NAME = {name: phase for phase, name in PHASE_NAMES.items()}
+
+
+@dataclass(frozen=True)
+class Schedule:
+    evocontrol: bool
+    sections: int  # K
+    updates_per_section: int
+    generations: int  # per section
+    linear_anneal: bool
+    steps_per_update: int  # low-level env steps one PPO update simulates
+    steps_per_generation: int  # low-level env steps one ES generation simulates
+
+    @classmethod
+    def from_config(cls, cfg, G: int, episode_steps: int) -> "Schedule":
+        p, e = cfg.ppo, cfg.es
+        evocontrol = cfg.method == "evocontrol"
+        sections = e.sections if evocontrol else 1
+        updates = 0 if cfg.method == "random" else max(p.total_steps // (p.num_envs * p.num_steps * sections), 1)
+        return cls(
+            evocontrol=evocontrol,
+            sections=sections,
+            updates_per_section=updates,
+            generations=e.generations if evocontrol else 0,
+            linear_anneal=e.anneal == "linear",
+            steps_per_update=p.num_envs * p.num_steps * G,
+            steps_per_generation=e.pop_size * e.rollouts * episode_steps,
+        )
+
+    def alpha(self, k) -> jax.Array:
+        """alpha_k as float32 (k an int or a traced int: the same arithmetic either way, so the same bits)."""
+        if not self.evocontrol:
+            return jnp.ones((), jnp.float32)
+        if not self.linear_anneal:
+            return jnp.zeros((), jnp.float32)
+        return (1.0 - jnp.asarray(k, jnp.float32) / self.sections).astype(jnp.float32)
+
+    @property
+    def alphas(self) -> tuple[float, ...]:
+        """alpha of every section, on the host."""
+        return tuple(float(a) for a in np.broadcast_to(np.asarray(self.alpha(np.arange(self.sections))),
+                                                       (self.sections,)))
+
+    @property
+    def final_alpha(self) -> float:
+        """The alpha of the controller a run ends with (Algorithm 2 line 21 in the last section)."""
+        return self.alphas[-1]
+
+    def evolves(self, section: int) -> bool:
+        """Whether section `section`'s ES phase runs its generations (alpha < 1: beta_NN matters)."""
+        return self.evocontrol and self.generations > 0 and self.alphas[section] < 1.0
+
+    @property
+    def units_per_section(self) -> int:
+        return self.updates_per_section + self.generations
+
+    @property
+    def units_total(self) -> int:
+        return self.sections * self.units_per_section
+
+    def units_done(self, section: int, phase: int, step: int) -> int:
+        if phase == DONE:
+            return self.units_total
+        return section * self.units_per_section + (self.updates_per_section if phase == ES_PHASE else 0) + step
+
+    def env_steps(self, section: int, phase: int, step: int) -> int:
+        """Low-level environment steps simulated up to (section, phase, step); skipped generations simulate none."""
+        if phase == DONE:
+            section, phase, step = self.sections, PPO_PHASE, 0
+        ppo_units = section * self.updates_per_section
+        es_units = sum(self.evolves(k) for k in range(section)) * self.generations
+        if phase == PPO_PHASE:
+            ppo_units += step
+        else:
+            ppo_units += self.updates_per_section
+            es_units += step if self.evolves(section) else 0
+        return ppo_units * self.steps_per_update + es_units * self.steps_per_generation
+
+    def progress(self, section: int, phase: int, step: int, alpha: float) -> dict:
+        """Plain-Python progress, for checkpoints' metadata, logs and the progress bar."""
+        return {
+            "section": section,
+            "phase": PHASE_NAMES[phase],
+            "step": step,
+            "alpha": alpha,
+            "units_done": self.units_done(section, phase, step),
+            "units_total": self.units_total,
+            "env_steps": self.env_steps(section, phase, step),
+        }
+
+
+def read_progress(schedule: Schedule, state, also=None):
+    """(`schedule.progress` of `state`, a host copy of the pytree `also`) from one device transfer: each separate
+    read of a device scalar is a round trip. `state` may be on the device or on the host."""
+    counters = (state.section, state.phase, state.step, state.alpha)
+    (section, phase, step, alpha), also = jax.device_get((counters, also))
+    return schedule.progress(int(section), int(phase), int(step), float(alpha)), also

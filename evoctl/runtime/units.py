@@ -1,0 +1,134 @@
+"""EvoControl's pure functions (evoctl.learn.evocontrol) as the compiled units of one config.
+
+A unit is one jitted call: the initial state, a PPO update (two programs: the episode starts, then the update),
+a chunk of members' fitness, PGPE's tell, and the phase changes. Each named unit's lowered program goes through
+the program cache (evoctl.runtime.programs) and can compile in a background thread while earlier units run
+(evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
+handling many generations, evaluation and the tests all reuse what was compiled once.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import OrderedDict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evoctl.learn.evocontrol import EvoControl, EvoState
+from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
+
+
+class Units:
+    def __init__(self, ec: EvoControl):
+        self.ec = ec
+        self.state_shapes = Once(lambda: jax.eval_shape(ec.init))  # the state's structure, traced once
+        self.init = self._unit("init", ec.init)
+        self.ppo_episode_starts = self._unit("ppo_episode_starts", ec.ppo_episode_starts)
+        self.ppo_step = self._unit("ppo_update", ec.ppo_update)
+        self.ppo_update = Composed(self.ppo_episode_starts, self.ppo_step)  # (state) -> (state, metrics)
+        self.evaluate_chunk = self._unit("evaluate_chunk", ec.chunk_fitness)
+        self.tell = self._unit("tell", ec.tell)
+        self.start_es = jax.jit(ec.start_es)
+        self.end_section = jax.jit(ec.end_section, static_argnums=(1, 2))
+        self._background: list = []
+
+    def _unit(self, name: str, fn) -> BackgroundCompiled:
+        """A compiled unit whose lowered program is cached on disk under its name and this config."""
+        return BackgroundCompiled(jax.jit(fn), name, self.program_key, self._state_treedef)
+
+    def program_key(self) -> str:
+        """Everything traced into the units: the config (its service, checkpoint and eval settings are not traced, so
+        a run resumed with other workers or checkpoint settings finds its programs), from which `build_bilevel` makes
+        the controller, and the controller's knobs outside the config (its class and unroll, for profiling)."""
+        data = self.ec.cfg.model_dump(mode="json")
+        for untraced in ("service", "checkpoint", "eval"):
+            data.pop(untraced)
+        bl = self.ec.bilevel
+        data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
+        return json.dumps(data, sort_keys=True)
+
+    def _state_treedef(self):
+        return jax.tree_util.tree_structure(self.state_shapes())
+
+    # --- compiling ahead of time ------------------------------------------------------------------------------
+    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True) -> None:
+        """Start compiling, in background threads, the units a process will run: the initial state (`init`: not for
+        a resumed run), the PPO update (`ppo`: not where a learner actor runs it), a chunk's fitness (`evaluate`: not
+        where ES workers run it) and PGPE's tell. Each call then finds its unit compiled, or waits for it; the ES
+        units compile while the PPO phase runs."""
+        schedule, state = self.ec.schedule, self.state_shapes
+        started = self._background
+        # In the order the loop needs them: lowering is serial (compile.LOWERING), XLA's compiles overlap.
+        if init:
+            started.append(self.init.compile_in_background(lambda: ()))
+            started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
+        if ppo and schedule.updates_per_section > 0:
+            started.extend(self.ppo_update.compile_in_background(lambda: (state(),)))
+        if schedule.evocontrol and schedule.generations > 0:
+            if evaluate:
+                def chunk_args():
+                    x = jax.eval_shape(self.ec.es_inputs, state())
+                    indices = jax.ShapeDtypeStruct((self.ec.chunk_size,), jnp.int32)
+                    return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
+
+                started.append(self.evaluate_chunk.compile_in_background(chunk_args))
+            fitness = jax.ShapeDtypeStruct((self.ec.cfg.es.pop_size,), jnp.float32)
+            started.append(self.tell.compile_in_background(lambda: (state(), fitness)))
+
+    def wait_for_compiles(self) -> None:
+        """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
+        and a run can end, or stop, without calling some unit it compiled (a run resumed in its last ES phase never
+        runs PPO). Errors are not raised here: a unit that is called raises its own."""
+        for future in self._background:
+            future.exception()
+
+    # --- population fitness -------------------------------------------------------------------------------------
+    def es_inputs(self, state: EvoState) -> dict:
+        """This generation's `EvoControl.es_inputs` on the host (numpy: cheap to ship to workers)."""
+        return jax.device_get(self.ec.es_inputs(state))
+
+    def slice_fitness(self, inputs: dict, start: int, count: int) -> np.ndarray:
+        """Fitness of members [start, start + count), on the host. Members go through in fixed-size chunks (the last
+        one padded) so a member's arithmetic never depends on which slice it came in: results are bitwise the same
+        however the population is split."""
+        chunks = jax.device_get(self._chunk_fitness(inputs, start, count))  # one read for all the chunks
+        return np.concatenate(chunks) if chunks else np.zeros((0,), np.float32)
+
+    def population_fitness(self, inputs: dict) -> jax.Array:
+        """The whole generation's fitness, left on the device."""
+        chunks = self._chunk_fitness(inputs, 0, self.ec.cfg.es.pop_size)
+        return chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks)
+
+    def _chunk_fitness(self, inputs: dict, start: int, count: int) -> list[jax.Array]:
+        chunk = self.ec.chunk_size
+        out = []
+        for lo in range(start, start + count, chunk):
+            n = min(chunk, start + count - lo)
+            idx = np.arange(lo, lo + chunk, dtype=np.int32)
+            idx[n:] = lo  # padding: recompute a real member, then drop it
+            fit = self.evaluate_chunk(
+                inputs["center"], inputs["std"], inputs["gen_key"], idx, inputs["rho_params"], inputs["alpha"]
+            )
+            out.append(fit if n == chunk else fit[:n])
+        return out
+
+
+_UNITS: OrderedDict[str, Units] = OrderedDict()
+_UNITS_LOCK = threading.Lock()
+_KEEP = 32  # configs whose units a process keeps (the least recently used go first)
+
+
+def units_for(cfg) -> Units:
+    """The process's compiled units of `cfg` (one per distinct config; built on first use)."""
+    key = cfg.to_json()
+    with _UNITS_LOCK:
+        units = _UNITS.get(key)
+        if units is None:
+            units = _UNITS[key] = Units(EvoControl.from_config(cfg))
+            while len(_UNITS) > _KEEP:
+                _UNITS.popitem(last=False)
+        _UNITS.move_to_end(key)
+        return units

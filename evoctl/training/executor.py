@@ -1,0 +1,54 @@
+"""Where a run's heavy units run. The training loop (evoctl.training.run) drives the state machine and hands an
+executor the two kinds of work that scale: a generation's population fitness and a PPO update. Two executors
+implement this protocol: `InProcessExecutor` below, and the Ray service (evoctl.service.driver.RayExecutor); the
+loop is the same code either way."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import jax
+import numpy as np
+
+from evoctl.learn.evocontrol import EvoState
+from evoctl.runtime.units import Units
+
+PPO_UNIT, EVALUATE_UNIT = "ppo", "evaluate"
+
+
+class Executor(Protocol):
+    # The units this executor runs in the loop's own process (compiled there, in the background, at the start).
+    local_units: frozenset[str]
+
+    def evaluate(self, state: EvoState) -> jax.Array | np.ndarray:
+        """Fitness (pop_size,) of the generation `state` is at."""
+
+    def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
+        """`state` after one PPO update, and the update's metrics."""
+
+    def metrics(self) -> dict:
+        """The executor's own numbers of the last generation (logged with its ES metrics)."""
+
+    def close(self) -> None:
+        """Release what the executor holds (actors, a Ray session it started)."""
+
+
+class InProcessExecutor:
+    """Everything in this process; a generation's inputs and fitness stay on the device."""
+
+    local_units = frozenset({PPO_UNIT, EVALUATE_UNIT})
+
+    def __init__(self, units: Units):
+        self.units = units
+
+    def evaluate(self, state: EvoState) -> jax.Array:
+        return self.units.population_fitness(self.units.ec.es_inputs(state))
+
+    def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
+        return self.units.ppo_update(state)
+
+    def metrics(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass
