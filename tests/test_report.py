@@ -14,7 +14,10 @@ import pytest
 
 from evoctl.config import load_config
 from evoctl.eval import report as rep
+from evoctl.eval.cache import RunEval
 from evoctl.eval.evaluate import ci95, normalized_score
+from evoctl.eval.plots import learning_curve, mean_curve
+from evoctl.eval.tables import Group, build_tables, group_key, group_row, normalize_returns, table_markdown
 
 TINY = "configs/tiny.yaml"
 FIXTURE_RUNS = {
@@ -61,22 +64,22 @@ def test_normalized_score_math():
     assert normalized_score(-2.0, -3.0, -1.0) == pytest.approx(50.0)
     assert normalized_score(-5.0, -3.0, -1.0) == pytest.approx(-100.0)
     assert normalized_score(1.0, 2.0, 2.0) == 0.0  # degenerate span
-    norm = rep.normalize_returns([-3.0, -2.0, -1.0, 0.0], -3.0, -1.0)
+    norm = normalize_returns([-3.0, -2.0, -1.0, 0.0], -3.0, -1.0)
     np.testing.assert_allclose(norm, [0.0, 50.0, 100.0, 150.0])
     assert ci95(norm) == pytest.approx(1.959963984540054 * np.std(norm, ddof=1) / 2.0)
 
 
 def fake_run(returns, *overrides):
     cfg = tiny(*overrides)
-    return rep.RunEval(Path(f"/nonexistent/{'-'.join(overrides)}"), cfg, "ckpt-00000001.parquet", len(returns),
-                       cfg.eval.seed, np.asarray(returns, np.float64), {"phase": "done"}, None, True)
+    return RunEval(Path(f"/nonexistent/{'-'.join(overrides)}"), cfg, "ckpt-00000001.parquet", len(returns),
+                   cfg.eval.seed, np.asarray(returns, np.float64), {"phase": "done"}, None, True)
 
 
 def fake_groups(runs):
     groups = {}
     for r in runs:
-        k = rep.group_key(r.cfg)
-        groups.setdefault(k, rep.Group(*k)).runs.append(r)
+        k = group_key(r.cfg)
+        groups.setdefault(k, Group(*k)).runs.append(r)
     return groups
 
 
@@ -88,11 +91,11 @@ def test_references_pick_the_best_non_evocontrol_baseline_and_pool_seeds():
         fake_run([-3.0, -3.5], "method=torque_lf"),
         fake_run([0.0, 0.0], "method=evocontrol"),  # never the 100 reference, even when best
     ]
-    (t,) = rep._tables(fake_groups(runs), per_kp=False)
+    (t,) = build_tables(fake_groups(runs), per_kp=False)
     ref = t["ref"]
     assert ref["normalized"] and ref["random_return"] == -4.0
     assert ref["best_baseline"]["method"] == "pd_position" and ref["best_baseline"]["mean_return"] == -2.0
-    rows = {r["label"]: r for r in (rep.group_row(g, ref) for g in t["groups"])}
+    rows = {r["label"]: r for r in (group_row(g, ref) for g in t["groups"])}
     assert rows["Fixed Cont. - Random"]["R"] == 0.0
     assert rows["Fixed Cont. - PD Position"]["R"] == pytest.approx(100.0)
     assert rows["Fixed Cont. - PD Position"]["seeds"] == 2 and rows["Fixed Cont. - PD Position"]["episodes"] == 4
@@ -112,13 +115,13 @@ def test_kp_tables_share_the_kp_free_baselines_and_one_normalisation():
         fake_run([-0.5], "method=evocontrol", "control.kp=10"),
     ]
     groups = fake_groups(runs)
-    tables = rep._tables(groups, per_kp=False)
+    tables = build_tables(groups, per_kp=False)
     assert [t["kp"] for t in tables] == [0.1, 10.0]
     for t in tables:
         methods = [g.method for g in t["groups"]]
         assert methods == ["pd_position", "random", "torque_lf", "evocontrol"]
         assert t["ref"]["best_baseline"]["mean_return"] == -1.0  # PD Position at Kp = 10, as in Table 5
-    per_kp = rep._tables(groups, per_kp=True)
+    per_kp = build_tables(groups, per_kp=True)
     assert per_kp[0]["ref"]["best_baseline"]["method"] == "torque_lf"
 
 
@@ -166,11 +169,11 @@ def test_render_several_kp_and_environments(tmp_path):
 
 def test_without_random_or_baseline_the_table_is_raw():
     runs = [fake_run([-2.0, -1.0], "method=pd_position"), fake_run([-1.0, -1.0], "method=evocontrol")]
-    (t,) = rep._tables(fake_groups(runs), per_kp=False)
+    (t,) = build_tables(fake_groups(runs), per_kp=False)
     assert not t["ref"]["normalized"] and t["ref"]["reason"] == "no `random` run"
-    rows = [rep.group_row(g, t["ref"]) for g in t["groups"]]
+    rows = [group_row(g, t["ref"]) for g in t["groups"]]
     assert all(r["R"] is None for r in rows)
-    md = rep._table_markdown(t, rows, per_kp=False)
+    md = table_markdown(t, rows, per_kp=False)
     assert "raw mean returns (not normalised)" in md.splitlines()[0]
     assert "| R ↑ (n/a: no `random` run) |" in md and "| Fixed Cont. - PD Position | n/a | -1.5 ± " in md
 
@@ -234,7 +237,7 @@ def test_plots_exist_and_are_images(report):
 def test_learning_curve_counts_rho_steps(runs):
     for name in ("pd_position-s0", "evocontrol-full_state-s0"):
         cfg = tiny(*FIXTURE_RUNS[name])
-        xs, ys = rep.learning_curve(runs[name], cfg)
+        xs, ys = learning_curve(runs[name], cfg)
         per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
         # 1024 rho steps in 256-step updates; the ES generation of evocontrol's section 1 is not counted
         np.testing.assert_array_equal(xs, per_update * np.arange(1, 5))
@@ -244,7 +247,7 @@ def test_learning_curve_counts_rho_steps(runs):
 def test_mean_curve_over_seeds():
     a = (np.array([256, 512, 768]), np.array([-3.0, -2.0, -1.0]))
     b = (np.array([256, 512]), np.array([-5.0, -4.0]))
-    xs, mean, lo, hi = rep._mean_curve([a, b])
+    xs, mean, lo, hi = mean_curve([a, b])
     np.testing.assert_array_equal(xs, [256, 512, 768])
     np.testing.assert_allclose(mean, [-4.0, -3.0, -1.0])
     np.testing.assert_allclose(lo, [-5.0, -4.0, -1.0])
@@ -253,7 +256,7 @@ def test_mean_curve_over_seeds():
 
 def test_eval_cache_reused_without_reevaluating(runs, report, tmp_path, monkeypatch):
     import evoctl.eval.evaluate as ev
-    import evoctl.training as training
+    import evoctl.eval.cache as eval_cache
 
     _, first = report
     for d in runs.values():
@@ -268,7 +271,7 @@ def test_eval_cache_reused_without_reevaluating(runs, report, tmp_path, monkeypa
 
     monkeypatch.setattr(ev, "evaluate_returns", boom)
     monkeypatch.setattr(ev, "trace", boom)
-    monkeypatch.setattr(training.Run, "open", boom)
+    monkeypatch.setattr(eval_cache, "open_run", boom)
     out = rep.write_report(list(runs.values()) + [runs["random-s0"]], tmp_path / "again", plots=False)
     again = json.loads((out / "report.json").read_text())
     assert all(r["cached"] for r in again["runs"]) and len(again["runs"]) == len(runs)
@@ -284,7 +287,7 @@ def test_raw_report_when_the_environment_has_no_random_run(runs, tmp_path):
 
 
 def test_missing_or_empty_run_dirs(tmp_path):
-    from evoctl.training import RunDirError
+    from evoctl.rundir import RunDirError
 
     with pytest.raises(RunDirError, match="no such run directory"):
         rep.write_report([tmp_path / "nope"], tmp_path / "out")

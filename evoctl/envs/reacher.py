@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -38,6 +40,11 @@ class Reacher1D(ControlEnv):
         self.fixed_goal = fixed_goal
         self._offset = _tip_offset(self.mj_model)
         self._tip_body = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "fingertip")
+
+    def goal_angle(self, obs) -> float:
+        """The goal angle of an observation, in [-pi, pi]: its goal_xy is R(goal) @ the fingertip's offset."""
+        g = math.atan2(float(obs[3]), float(obs[2])) - math.atan2(float(self._offset[1]), float(self._offset[0]))
+        return float(math.atan2(math.sin(g), math.cos(g)))
 
     def reset(self, rng: jax.Array):
         k_q, k_qd, k_goal = jax.random.split(rng, 3)
@@ -81,6 +88,10 @@ class SafetyReacher(ControlEnv):
         super().__init__(episode_steps, timestep)
         self.obstacle_prob = obstacle_prob
         self._goal_xy = np.asarray(_tip_xy(jnp.asarray(self.goal), _tip_offset(self.mj_model)))
+
+    def goal_angle(self, obs) -> float:
+        """The goal angle, pi/2 in every episode (`obs` is unused: the signature is Reacher1D's)."""
+        return self.goal
 
     def reset(self, rng: jax.Array):
         k_on, k_ang, k_rad = jax.random.split(rng, 3)
