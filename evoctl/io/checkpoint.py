@@ -1,33 +1,31 @@
 """Pickle-free checkpoints: one parquet file per training state.
 
-A training state is a handful of named *groups* (``"ppo"``, ``"pgpe"``,
-``"beta"``, ``"loop"``, ...), each an arbitrary JAX/numpy pytree (nested
-dicts, lists/tuples, flax ``struct.dataclass``es, optax NamedTuple states).
-:func:`save_checkpoint` writes ONE parquet file with one row per array leaf:
+A training state is a handful of named *groups* (`"ppo"`, `"pgpe"`,
+`"beta"`, `"loop"`, ...), each an arbitrary JAX/numpy pytree (nested
+dicts, lists/tuples, flax `struct.dataclass`es, optax NamedTuple states).
+`save_checkpoint` writes ONE parquet file with one row per array leaf:
 
-==========  ===============  ==================================================
 column      arrow type       content
-==========  ===============  ==================================================
-``group``   string           group name
-``path``    string           stable key path inside the group, ``/``-joined,
-                             e.g. ``params/Dense_0/kernel``, ``0/mu/w``
-``dtype``   string           numpy dtype name (``float32``, ``uint32``, ...);
-                             typed PRNG keys are stored as ``key<fry>`` with
-                             their raw ``uint32`` key data
-``shape``   list<int64>      array shape (``[]`` for scalars)
-``data``    large_binary     raw little-endian C-order bytes
-``crc32``   int64            zlib.crc32 of ``data`` (integrity check)
-==========  ===============  ==================================================
+----------  ---------------  --------------------------------------------------
+`group`     string           group name
+`path`      string           stable key path inside the group, `/`-joined,
+                             e.g. `params/Dense_0/kernel`, `0/mu/w`
+`dtype`     string           numpy dtype name (`float32`, `uint32`, ...);
+                             typed PRNG keys are stored as `key<fry>` with
+                             their raw `uint32` key data
+`shape`     list<int64>      array shape (`[]` for scalars)
+`data`      large_binary     raw little-endian C-order bytes
+`crc32`     int64            zlib.crc32 of `data` (integrity check)
 
-File-level (arrow schema) metadata holds ``evoctl.format_version`` (``"1"``),
-``evoctl.metadata`` (JSON of the caller's metadata: resolved config,
-progress, ...) and ``evoctl.groups`` (JSON list of group names, so that empty
+File-level (arrow schema) metadata holds `evoctl.format_version` (`"1"`),
+`evoctl.metadata` (JSON of the caller's metadata: resolved config,
+progress, ...) and `evoctl.groups` (JSON list of group names, so that empty
 groups survive a round trip).
 
 Loading never executes code: the file is parsed by pyarrow and every leaf is
-rebuilt with ``np.frombuffer``.  Every failure mode (missing / zero-byte /
+rebuilt with `np.frombuffer`.  Every failure mode (missing / zero-byte /
 truncated / non-parquet file, foreign schema, wrong version, corrupt leaf,
-template mismatch) raises :class:`CheckpointError` with a one-line message that
+template mismatch) raises `CheckpointError` with a one-line message that
 names the file.
 """
 
@@ -53,7 +51,7 @@ FORMAT_VERSION = "1"
 KEY_FORMAT_VERSION = b"evoctl.format_version"
 KEY_METADATA = b"evoctl.metadata"
 KEY_GROUPS = b"evoctl.groups"
-#: Key under which :class:`CheckpointManager` records counter/score in metadata.
+# Key under which `CheckpointManager` records counter/score in metadata.
 MANAGER_KEY = "evoctl.checkpoint"
 
 COLUMNS = ("group", "path", "dtype", "shape", "data", "crc32")
@@ -93,11 +91,11 @@ def _fsync_dir(directory: Path) -> None:
 
 
 def atomic_write_table(path: str | os.PathLike, table: pa.Table, **write_kwargs: Any) -> Path:
-    """Write ``table`` as parquet to ``path`` atomically.
+    """Write `table` as parquet to `path` atomically.
 
-    Writes to a hidden temp file (``.NAME.XXXX.tmp``) in the same directory,
-    flushes + fsyncs it, ``os.replace``s it onto ``path`` and fsyncs the
-    directory.  On any exception the temp file is removed and ``path`` is left
+    Writes to a hidden temp file (`.NAME.XXXX.tmp`) in the same directory,
+    flushes + fsyncs it, `os.replace`s it onto `path` and fsyncs the
+    directory.  On any exception the temp file is removed and `path` is left
     untouched (either absent or the previous complete version).
     """
     path = Path(path)
@@ -147,9 +145,9 @@ def _render_key(k: Any) -> str:
 
 
 def render_key_path(key_path: Iterable[Any]) -> str:
-    """Stable ``/``-joined rendering of a JAX key path (``""`` for the root).
+    """Stable `/`-joined rendering of a JAX key path (`""` for the root).
 
-    ``"/"`` and ``"%"`` inside dict keys / attribute names are percent-escaped.
+    `"/"` and `"%"` inside dict keys / attribute names are percent-escaped.
     """
     return "/".join(_render_key(k) for k in key_path)
 
@@ -282,7 +280,7 @@ def _build_table(groups: Mapping[str, Any], metadata: Mapping[str, Any]) -> pa.T
 
 
 def save_checkpoint(path: str | os.PathLike, groups: Mapping[str, Any], metadata: Mapping[str, Any]) -> Path:
-    """Atomically write ``groups`` (name -> pytree) and JSON ``metadata`` to ``path``."""
+    """Atomically write `groups` (name -> pytree) and JSON `metadata` to `path`."""
     table = _build_table(groups, metadata)
     return atomic_write_table(path, table)
 
@@ -431,16 +429,16 @@ def _restore_leaf(path: Path, gname: str, p: str, tmpl: Any, stored: _Leaf) -> A
 def load_checkpoint(
     path: str | os.PathLike, templates: Mapping[str, Any] | None = None
 ) -> tuple[dict[str, Any], dict]:
-    """Load a checkpoint written by :func:`save_checkpoint`.
+    """Load a checkpoint written by `save_checkpoint`.
 
-    Returns ``(groups, metadata)``.  Without ``templates`` each group is a flat
-    ``{path: np.ndarray}`` dict (typed PRNG keys come back as their raw
-    ``uint32`` key data).  With ``templates`` (group name -> pytree; leaves
-    may be arrays, ``jax.ShapeDtypeStruct``s or python scalars) every templated
+    Returns `(groups, metadata)`.  Without `templates` each group is a flat
+    `{path: np.ndarray}` dict (typed PRNG keys come back as their raw
+    `uint32` key data).  With `templates` (group name -> pytree; leaves
+    may be arrays, `jax.ShapeDtypeStruct`s or python scalars) every templated
     group is rebuilt into the template's structure, with dtype/shape checked
     leaf by leaf; array leaves come back as numpy arrays, python-scalar leaves
     as the same python type, typed PRNG keys as typed JAX key arrays.  Groups
-    in the file but not in ``templates`` are returned flat.
+    in the file but not in `templates` are returned flat.
     """
     import jax
 
@@ -486,12 +484,12 @@ class LoadedCheckpoint(NamedTuple):
 
 
 class CheckpointManager:
-    """Rotating checkpoints in ``RUN_DIR/checkpoints/ckpt-{counter:08d}.parquet``.
+    """Rotating checkpoints in `RUN_DIR/checkpoints/ckpt-{counter:08d}.parquet`.
 
-    ``save`` writes atomically, then prunes to the newest ``keep`` files plus
-    the best-scoring one (``mode="max"``: higher score is better).  Files whose
-    metadata cannot be read are never deleted (nor counted towards ``keep``);
-    ``latest_valid`` never deletes or renames anything either.
+    `save` writes atomically, then prunes to the newest `keep` files plus
+    the best-scoring one (`mode="max"`: higher score is better).  Files whose
+    metadata cannot be read are never deleted (nor counted towards `keep`);
+    `latest_valid` never deletes or renames anything either.
     """
 
     def __init__(self, run_dir: str | os.PathLike, keep: int, mode: str = "max") -> None:
@@ -577,7 +575,7 @@ class CheckpointManager:
         return best_path
 
     def prune(self, protect: Path | None = None) -> list[Path]:
-        """Delete readable checkpoints outside (newest ``keep``) + best. Returns deleted paths."""
+        """Delete readable checkpoints outside (newest `keep`) + best. Returns deleted paths."""
         readable: list[Path] = []
         best_key, best_path = None, None
         for p in self.list():
@@ -612,7 +610,7 @@ class CheckpointManager:
     ) -> tuple[LoadedCheckpoint | None, list[str]]:
         """Newest checkpoint that loads, plus one warning line per skipped bad file.
 
-        Returns ``(LoadedCheckpoint | None, warnings)``.  Nothing is deleted or
+        Returns `(LoadedCheckpoint | None, warnings)`.  Nothing is deleted or
         renamed.
         """
         warnings: list[str] = []

@@ -1,12 +1,12 @@
 """Scalar metrics: long-format parquet (source of truth) + optional TensorBoard.
 
-``RUN_DIR/metrics.parquet`` has columns ``kind`` (string, e.g. ``"ppo"``,
-``"es"``, ``"eval"``), ``step`` (int64), ``name`` (string), ``value``
-(float64) and ``wall_time`` (float64, unix seconds).  Rows are buffered in
-memory and :meth:`MetricsLogger.flush` atomically rewrites the whole file, so
+`RUN_DIR/metrics.parquet` has columns `kind` (string, e.g. `"ppo"`,
+`"es"`, `"eval"`), `step` (int64), `name` (string), `value`
+(float64) and `wall_time` (float64, unix seconds).  Rows are buffered in
+memory and `MetricsLogger.flush` atomically rewrites the whole file, so
 the file on disk is always a complete snapshot (crash-safe, no appends to
-repair).  Scalars are mirrored to TensorBoard (``RUN_DIR/tb``) as
-``kind/name``.
+repair).  Scalars are mirrored to TensorBoard (`RUN_DIR/tb`) as
+`kind/name`.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def _load_table(path: Path) -> pa.Table:
 
 
 def read_metrics_table(run_dir: str | os.PathLike) -> pa.Table:
-    """``RUN_DIR/metrics.parquet`` as a pyarrow Table (empty table if absent)."""
+    """`RUN_DIR/metrics.parquet` as a pyarrow Table (empty table if absent)."""
     path = Path(run_dir) / METRICS_FILE
     if not path.exists():
         return SCHEMA.empty_table()
@@ -73,7 +73,7 @@ def read_metrics_table(run_dir: str | os.PathLike) -> pa.Table:
 def read_metrics(
     run_dir: str | os.PathLike, kind: str | None = None, name: str | None = None
 ) -> list[dict[str, Any]]:
-    """Rows of ``RUN_DIR/metrics.parquet`` as dicts, optionally filtered by kind/name."""
+    """Rows of `RUN_DIR/metrics.parquet` as dicts, optionally filtered by kind/name."""
     rows = read_metrics_table(run_dir).to_pylist()
     if kind is not None:
         rows = [r for r in rows if r["kind"] == kind]
@@ -97,12 +97,12 @@ def _to_float(name: str, v: Any) -> float:
 class MetricsLogger:
     """Buffered scalar logger for one run directory.
 
-    ``log(kind, step, values)`` buffers rows; ``flush()`` atomically rewrites
-    ``RUN_DIR/metrics.parquet`` with *all* rows (previous + new) and flushes
+    `log(kind, step, values)` buffers rows; `flush()` atomically rewrites
+    `RUN_DIR/metrics.parquet` with *all* rows (previous + new) and flushes
     TensorBoard.  On construction existing rows are loaded so a resumed run
-    appends; ``truncate_after={kind: step}`` drops existing rows of that kind
-    with ``step > truncate_after[kind]`` (rows of other kinds are kept).
-    The truncation hits the parquet file at the next ``flush``; TensorBoard
+    appends; `truncate_after={kind: step}` drops existing rows of that kind
+    with `step > truncate_after[kind]` (rows of other kinds are kept).
+    The truncation hits the parquet file at the next `flush`; TensorBoard
     event files are append-only and are not rewritten.
     """
 
@@ -145,7 +145,7 @@ class MetricsLogger:
         return len(self._cols["kind"])
 
     def log(self, kind: str, step: int, values: Mapping[str, Any], wall_time: float | None = None) -> None:
-        """Buffer one row per ``values`` entry (value stored as float64)."""
+        """Buffer one row per `values` entry (value stored as float64)."""
         if self._closed:
             raise RuntimeError("MetricsLogger is closed")
         if not isinstance(kind, str) or not kind:

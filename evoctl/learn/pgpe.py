@@ -2,18 +2,18 @@
 
 The update is evosax 0.3.2's PGPE (centered-rank shaping, antithetic
 mean/std gradients, optax optimiser on the centre, std change clipped to
-``std_max_change``), but the population is drawn so that member ``i`` is a pure
-function of ``(gen_key, i, center, std)``.  Any slice of the population can
-therefore be regenerated on any worker, and ``tell`` only needs the fitness
+`std_max_change`), but the population is drawn so that member `i` is a pure
+function of `(gen_key, i, center, std)`.  Any slice of the population can
+therefore be regenerated on any worker, and `tell` only needs the fitness
 vector (not the population) to reproduce the update.
 
 Conventions:
-  * fitness is MAXIMISED (episodic return); evosax minimises, so ``tell``
+  * fitness is MAXIMISED (episodic return); evosax minimises, so `tell`
     feeds it the negated fitness.
-  * keys are raw uint32 ``jax.random.PRNGKey`` arrays.
-  * antithetic layout as in evosax: member ``i < P/2`` is ``center + std*z_i``,
-    member ``i >= P/2`` is ``center - std*z_{i-P/2}``, with
-    ``z_j = normal(fold_in(gen_key, j), (D,))``.
+  * keys are raw uint32 `jax.random.PRNGKey` arrays.
+  * antithetic layout as in evosax: member `i < P/2` is `center + std*z_i`,
+    member `i >= P/2` is `center - std*z_{i-P/2}`, with
+    `z_j = normal(fold_in(gen_key, j), (D,))`.
 """
 
 from __future__ import annotations
@@ -82,13 +82,13 @@ def member_params(
     indices: jax.Array,
     pop_size: int,
 ) -> jax.Array:
-    """Parameters of population members ``indices`` -> (len(indices), D).
+    """Parameters of population members `indices` -> (len(indices), D).
 
-    ``pop_size`` must be a Python int (it fixes the antithetic split).
+    `pop_size` must be a Python int (it fixes the antithetic split).
 
     Bitwise reproducible for jitted calls on one backend, whatever the slice.
     Eager calls (or another backend) can differ in the last ulp, because XLA
-    fuses ``center + std * z`` into an FMA under jit; ``tell`` regenerates
+    fuses `center + std * z` into an FMA under jit; `tell` regenerates
     under jit, so evaluate jitted too if you need exact agreement.
     """
     assert pop_size % 2 == 0, "Population size must be even (antithetic)."
@@ -99,7 +99,7 @@ def member_params(
     def one(i):
         z = _noise(gen_key, i % half, num_dims)
         # Negating is exact in IEEE, so this matches evosax's
-        # ``mean + std * concat([z, -z])`` bit for bit.
+        # `mean + std * concat([z, -z])` bit for bit.
         z = jnp.where(i < half, z, -z)
         return center + std * z
 
@@ -109,9 +109,9 @@ def member_params(
 def ask_slice(
     state: PGPEState, gen_key: jax.Array, start, count: int, pop_size: int
 ) -> jax.Array:
-    """Members ``start .. start+count-1`` -> (count, D).
+    """Members `start .. start+count-1` -> (count, D).
 
-    ``count`` and ``pop_size`` must be static; ``start`` may be traced.
+    `count` and `pop_size` must be static; `start` may be traced.
     """
     indices = start + jnp.arange(count, dtype=jnp.int32)
     return member_params(state.center, state.std, gen_key, indices, pop_size)
@@ -153,7 +153,7 @@ def shaped_fitness(fitness: jax.Array) -> jax.Array:
 
 
 def _pgpe_update(state: PGPEState, plus_half, shaped, cfg: PGPEConfig):
-    """evosax 0.3.2 ``PGPE._tell`` verbatim (on already-shaped fitness), given the population's first half (the
+    """evosax 0.3.2 `PGPE._tell` verbatim (on already-shaped fitness), given the population's first half (the
     only part it reads)."""
     p = cfg.pop_size
     z_scaled = plus_half - state.center
@@ -208,9 +208,9 @@ def _finite_stats(fitness: jax.Array) -> dict:
 def tell(
     state: PGPEState, gen_key: jax.Array, fitness: jax.Array, cfg: PGPEConfig
 ) -> tuple[PGPEState, dict]:
-    """One PGPE step from the fitness (to maximise) of the ``gen_key`` population.
+    """One PGPE step from the fitness (to maximise) of the `gen_key` population.
 
-    jit with ``jax.jit(tell, static_argnames=("cfg",))``.
+    jit with `jax.jit(tell, static_argnames=("cfg",))`.
     """
     fitness = jnp.asarray(fitness, dtype=jnp.float32)
     assert fitness.shape == (cfg.pop_size,), (fitness.shape, cfg.pop_size)
