@@ -61,3 +61,16 @@ def test_each_part_imports_only_the_parts_below_it():
 def test_only_the_service_imports_ray():
     users = {str(p.relative_to(PACKAGE)) for p in modules() if any(n.split(".")[0] == "ray" for n in imports(p))}
     assert users and all(u.startswith("service/") for u in users), users
+
+
+def test_every_name_table_follows_the_config():
+    """The names are written once, in evoctl.config; the tables that give each name its behaviour cover exactly
+    those names."""
+    from evoctl import config
+    from evoctl.control import lowlevel, methods
+    from evoctl.envs import SUITE
+    from evoctl.envs.reacher import Reacher1D, SafetyReacher
+
+    assert tuple(lowlevel.VARIANTS) == config.VARIANTS
+    assert set(methods.METHOD_LAWS) | {"evocontrol"} == set(config.METHODS)
+    assert config.ENVS == (Reacher1D.name, SafetyReacher.name, *SUITE)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from evoctl.config import ENVS
 from evoctl.envs import ordered_sums
 from evoctl.envs.base import ControlEnv, JointSpec
 from evoctl.envs.brax_suite import SUITE, BraxSuiteEnv
@@ -9,7 +10,7 @@ from evoctl.envs.reacher import Reacher1D, SafetyReacher
 
 ordered_sums.install()  # before anything traces MJX: GPU runs of every env are the same bits each time
 
-ENV_NAMES = (Reacher1D.name, SafetyReacher.name, *SUITE)  # the order of evoctl.config.ENVS
+ENV_NAMES = ENVS  # evoctl's reachers, then brax's suite (SUITE), in the config's order
 
 
 def build_env(name: str, episode_steps: int = 1000, timestep: float = 0.002, options=None) -> ControlEnv:
