@@ -75,7 +75,7 @@ def summary(ec: EvoControl, returns: np.ndarray) -> dict:
         "mean_return": float(np.mean(returns)),
         "ci95": ci95(returns),
         "std_return": float(np.std(returns, ddof=1)) if returns.size > 1 else 0.0,
-        "alpha": float(ec.final_alpha()) if cfg.method == "evocontrol" else 1.0,
+        "alpha": ec.schedule.final_alpha,
         "returns": [float(r) for r in returns],
     }
 
