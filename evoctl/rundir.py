@@ -63,6 +63,7 @@ class OpenedRun:
     state: EvoState | None  # None: no valid checkpoint yet
     warnings: list[str]  # checkpoints passed over, and why
     wall_before: float  # training wall time up to `state`
+    checkpoint: Path | None  # the file `state` came from
 
 
 def open_run(run_dir: str | Path) -> OpenedRun:
@@ -75,7 +76,7 @@ def open_run(run_dir: str | Path) -> OpenedRun:
     ec = units.ec
     loaded, warnings = CheckpointManager(d, keep=1).latest_valid({"state": units.state_shapes()})
     if loaded is None:
-        return OpenedRun(d, cfg, ec, None, warnings, 0.0)
+        return OpenedRun(d, cfg, ec, None, warnings, 0.0, None)
     state = jax.tree_util.tree_map(jax.numpy.asarray, loaded.groups["state"])
     wall = float(loaded.metadata.get("progress", {}).get("wall_time", 0.0))
-    return OpenedRun(d, cfg, ec, state, warnings, wall)
+    return OpenedRun(d, cfg, ec, state, warnings, wall, loaded.path)

@@ -22,7 +22,7 @@ from evoctl.config import from_dict
 from evoctl.eval import evaluate
 from evoctl.io.checkpoint import CheckpointManager, read_metadata
 from evoctl.learn.schedule import read_progress
-from evoctl.rundir import OpenedRun, open_run
+from evoctl.rundir import open_run
 
 log = logging.getLogger(__name__)
 
@@ -97,14 +97,6 @@ def _peek(run_dir: Path):
         return None, None
 
 
-def _loaded_checkpoint(opened: OpenedRun) -> str:
-    """The file name of the checkpoint `opened.state` came from: open_run tries the newest first and leaves one
-    warning per file it passes over."""
-    listed = CheckpointManager(opened.dir, keep=1).list()
-    skipped = len(opened.warnings)
-    return listed[-(skipped + 1)].name if skipped < len(listed) else listed[-1].name
-
-
 def _goal_angle(env, obs0: np.ndarray) -> float | None:
     """The goal angle plotted beside q; None for an env without one goal angle (the Brax suite)."""
     goal_angle = getattr(env, "goal_angle", None)
@@ -155,7 +147,7 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, eval_seed: int | No
         notes.append(f"{run_dir}: no valid checkpoint; left out of the report")
         return None, notes
     ec, state, cfg = opened.ec, opened.state, opened.cfg
-    ckpt = _loaded_checkpoint(opened)
+    ckpt = opened.checkpoint.name
     n = int(episodes or cfg.eval.episodes)
     seed = int(cfg.eval.seed if eval_seed is None else eval_seed)
     key, tkey = _eval_key(ckpt, n, seed), _trace_key(ckpt, seed)
