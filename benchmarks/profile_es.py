@@ -48,7 +48,7 @@ import mujoco
 import numpy as np
 
 from evoctl.config import load_config
-from evoctl.control.bilevel import BetaParams, BiLevel
+from evoctl.control.bilevel import BetaLayers, BetaParams, BiLevel
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.runtime.units import Units, units_for
@@ -59,11 +59,11 @@ from throughput import device_name, physics_loop, reset_states, timed, write_res
 
 def fitness_fn(ec: EvoControl, bl, members_of):
     """jit(center, std, gen_key, rho_params, alpha) -> fitness, with `members_of(center, std, gen_key)` giving
-    what each member's BetaParams.flat holds (and its vmap axis)."""
+    each member's flat parameters or, already unravelled, its layers (and their vmap axis)."""
     policy = ec.ppo.policy(deterministic=True)
 
     def member_fitness(params, keys, rho_params, alpha):
-        beta = BetaParams(params, alpha)
+        beta = BetaParams(params, alpha) if isinstance(params, jax.Array) else BetaLayers(params, alpha)
         return jnp.mean(jax.vmap(lambda k: bl.episode_return(k, policy, rho_params, beta))(keys))
 
     def run(center, std, gen_key, rho_params, alpha):

@@ -130,9 +130,9 @@ def test_auto_sizing_one_worker_per_gpu_else_per_cpu():
     assert plan_workers(3, [{"CPU": 8, "GPU": 2}]) == WorkerPlan(3, 1.0, WORKER_GPUS)
     # One worker per GPU and the learner beside one of them: the phases never overlap.
     assert 2 * WORKER_GPUS > 1.0 and WORKER_GPUS < 1.0
-    for bad in (0, -1, "4"):
-        with pytest.raises(ConfigError):
-            plan_workers(bad, [{"CPU": 2}])
+    for bad in (0, -1, "four"):  # refused where every worker count is checked: the config (and --workers)
+        with pytest.raises(ConfigError, match="service.workers"):
+            load_config(TINY, [f"service.workers={bad}"])
 
 
 @pytest.mark.parametrize("pop,chunk", [(12, 4), (10, 4), (512, 64), (8, 16), (100, 7)])

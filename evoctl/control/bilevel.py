@@ -23,7 +23,6 @@ Two views of the same `high_level_step`:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Callable
 
@@ -39,8 +38,17 @@ from evoctl.envs.base import ControlEnv
 class BetaParams:
     """The low-level controller's learnable part: beta_NN's flat parameters and the blend weight alpha."""
 
-    flat: jax.Array  # (D,) float32, empty when there is no network; inside a rollout, the unravelled layers
+    flat: jax.Array  # (D,) float32 (what PGPE evolves), empty when there is no network
     alpha: jax.Array  # scalar float32
+
+
+@struct.dataclass
+class BetaLayers:
+    """BetaParams with the network's parameters as layer matrices: what a rollout reads at every low-level step
+    (unravelled once, outside the low-level loop)."""
+
+    layers: object  # flax parameters (BetaNet.unravel), or an empty array when there is no network
+    alpha: jax.Array
 
 
 @struct.dataclass
@@ -79,11 +87,12 @@ class BiLevel:
         state = self.env.reset(key)
         return Carry(state, pd.init_memory(self.env.joint_pos(state)), jnp.zeros((), jnp.int32))
 
-    def unravel(self, beta: BetaParams) -> BetaParams:
+    def unravel(self, beta: BetaParams | BetaLayers) -> BetaLayers:
         """beta with its network's parameters as layer matrices (done once, outside the low-level loop)."""
-        if self.beta is None or isinstance(beta.flat, Mapping):  # no network, or already unravelled
+        if isinstance(beta, BetaLayers):
             return beta
-        return beta.replace(flat=self.beta.unravel(beta.flat))
+        layers = beta.flat if self.beta is None else self.beta.unravel(beta.flat)
+        return BetaLayers(layers, beta.alpha)
 
     def high_level_step(
         self, carry: Carry, action: jax.Array, beta: BetaParams, record: bool = False, hold: bool = True
@@ -105,7 +114,7 @@ class BiLevel:
             u = pd.torque(self.law, target, e, edot, self.gains.kp, self.gains.kd, joints)
             if self.beta is not None:
                 obs_nn = lowlevel.observation(self.beta.variant, state.obs, target, e, q, qd, i / self.G)
-                u_nn = self.beta.command(beta.flat, obs_nn, e, edot)
+                u_nn = self.beta.command(beta.layers, obs_nn, e, edot)
                 u = lowlevel.blend(beta.alpha, u, u_nn, joints)
             new_state = env.step(state, u)
             new_mem = pd.advance(self.law, mem, target, self.dt, joints)
