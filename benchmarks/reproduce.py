@@ -6,8 +6,8 @@ and Table 5 (reacher1d, Kp sweep).
                                    [--out benchmarks/results] [--dry-run]
 
 Table 3's order (the most informative cells first): EvoControl (Full State) and the six
-non-EvoControl rows on every env, Ant first and Reacher 1D last, seed by seed; then the other five EvoControl
-variants. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
+non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
+seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
 fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run.
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
@@ -29,7 +29,9 @@ import jax
 
 from evoctl.config import load_config
 from evoctl.eval.evaluate import evaluate_returns, summary
-from evoctl.training import Run
+from evoctl.learn.evocontrol import EvoControl
+from evoctl.learn.seeds import seed_state
+from evoctl.training import RunGroup
 
 BUDGETS = {
     "paper": [],  # the config defaults are the paper's values
@@ -64,32 +66,28 @@ TABLE5_KP = [1.0, 0.001, 0.1, 10.0]
 KP_FREE = {"torque_lf", "torque_hf", "random"}  # no PD term: one run serves every Kp column
 
 
-def plan_table3(seeds: list[int], only: list[str] | None, envs: list[str] | None = None):
+def plan_table3(only: list[str] | None, envs: list[str] | None = None):
     overrides = dict(METHODS)
     jobs = []
     for rows in (TABLE3_FIRST, TABLE3_THEN):
-        for seed in seeds:
-            for env in envs or TABLE3_ENVS:
-                for name in rows:
-                    if not only or name in only:
-                        jobs.append((f"t3-{env}-{name}-s{seed}", [f"env={env}", *overrides[name], f"seed={seed}"]))
+        for env in envs or TABLE3_ENVS:
+            for name in rows:
+                if not only or name in only:
+                    jobs.append((f"t3-{env}-{name}", [f"env={env}", *overrides[name]]))
     return jobs
 
 
-def plan(table: str, seeds: list[int], only: list[str] | None, kps: list[float] | None = None,
-         envs: list[str] | None = None):
-    jobs = plan_table3(seeds, only, envs) if table in ("3", "all") else []
-    for seed in seeds:
-        for name, ov in METHODS:
-            if only and name not in only:
-                continue
-            if table in ("4", "all"):
-                jobs.append((f"t4-safety_reacher-{name}-s{seed}", ["env=safety_reacher", *ov, f"seed={seed}"]))
-            if table in ("5", "all"):
-                for kp in (kps or TABLE5_KP) if name not in KP_FREE else [1.0]:
-                    jobs.append((f"t5-reacher1d-kp{kp:g}-{name}-s{seed}",
-                                 ["env=reacher1d", *ov, f"control.kp={kp}", f"seed={seed}"]))
-    # Seed-major within priority: every method's first seed before any second seed.
+def plan(table: str, only: list[str] | None, kps: list[float] | None = None, envs: list[str] | None = None):
+    """(cell, overrides) in priority order; each cell trains all its seeds together (one run, `seeds`)."""
+    jobs = plan_table3(only, envs) if table in ("3", "all") else []
+    for name, ov in METHODS:
+        if only and name not in only:
+            continue
+        if table in ("4", "all"):
+            jobs.append((f"t4-safety_reacher-{name}", ["env=safety_reacher", *ov]))
+        if table in ("5", "all"):
+            for kp in (kps or TABLE5_KP) if name not in KP_FREE else [1.0]:
+                jobs.append((f"t5-reacher1d-kp{kp:g}-{name}", ["env=reacher1d", *ov, f"control.kp={kp}"]))
     return jobs
 
 
@@ -122,35 +120,39 @@ def main(argv=None) -> int:
                 for line in path.read_text().splitlines() if line.strip()}
     start = time.monotonic()
     done_dirs = []
-    for name, overrides in plan(args.table, args.seeds, args.only, args.kp, args.envs):
-        if name in measured:
-            print(f"skip (measured): {name}", flush=True)
+    for cell, overrides in plan(args.table, args.only, args.kp, args.envs):
+        seeds = [seed for seed in args.seeds if f"{cell}-s{seed}" not in measured]
+        for seed in sorted(set(args.seeds) - set(seeds)):
+            print(f"skip (measured): {cell}-s{seed}", flush=True)
+        if not seeds:
             continue
         if args.dry_run:
-            print(f"would run: {name}  ({' '.join(overrides)})", flush=True)
+            print(f"would run: {cell} seeds {seeds}  ({' '.join(overrides)})", flush=True)
             continue
         if args.time_limit is not None and time.monotonic() - start > args.time_limit:
-            print(f"time limit reached; not started: {name}", flush=True)
+            print(f"time limit reached; not started: {cell}", flush=True)
             continue
-        run_dir = runs_dir / name
-        if (run_dir / "eval.json").exists() or run_dir.exists():
-            print(f"skip (exists): {name}", flush=True)
-            done_dirs.append(run_dir)
+        run_dir = runs_dir / f"{cell}-s{'-'.join(map(str, seeds))}"
+        if run_dir.exists():
+            print(f"skip (exists): {run_dir}", flush=True)
+            done_dirs += [run_dir / f"s{seed}" for seed in seeds]
             continue
-        cfg = load_config(None, BUDGETS[args.budget] + overrides)
+        cfg = load_config(None, BUDGETS[args.budget] + overrides + [f"seeds={seeds}"])
         t = time.monotonic()
-        run = Run.create(run_dir, cfg)
+        run = RunGroup.create(run_dir, cfg)
         state = run.train()
         train_s = time.monotonic() - t
-        returns = evaluate_returns(run.ec, state, cfg.eval.episodes, cfg.eval.seed)
-        row = summary(run.ec, returns)
-        row.update(name=name, budget=args.budget, device=device_name(), train_wall_s=train_s,
-                   total_wall_s=time.monotonic() - t, run_dir=str(run_dir))
-        with log_path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        done_dirs.append(run_dir)
-        print(f"{name}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}  "
-              f"(train {train_s:.1f} s)", flush=True)
+        for i, seed in enumerate(seeds):
+            ec = EvoControl.from_config(cfg.seed_config(seed), bilevel=run.ec.bilevel)
+            returns = evaluate_returns(ec, seed_state(state, i), cfg.eval.episodes, cfg.eval.seed)
+            row = summary(ec, returns)
+            row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
+                       train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"))
+            with log_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            done_dirs.append(run_dir / f"s{seed}")
+            print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}  "
+                  f"({len(seeds)} seeds trained together in {train_s:.1f} s)", flush=True)
     if args.report and done_dirs:
         from evoctl.eval.report import write_report
 

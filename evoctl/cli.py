@@ -24,6 +24,8 @@ def _config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key (dotted, repeatable), e.g. --set ppo.num_envs=64")
     p.add_argument("--seed", type=int, default=None, help="training seed (overrides the config's)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="train these seeds together in one run, each in RUN_DIR/s<seed> (overrides the config's seeds)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -128,43 +130,49 @@ def _train_loop(cfg, args, open_run) -> int:
             run.train(state, executor, progress=progress)
     finally:
         executor.close()
-    print(f"done: {run.dir}  (evaluate with: evoctl eval {run.dir})")
+    where = run.dir if run.cfg.seeds is None else run.dir / f"s{run.cfg.seeds[0]}"
+    print(f"done: {run.dir}  (evaluate with: evoctl eval {where})")
     return 0
 
 
 def cmd_train(args) -> int:
     from evoctl.config import load_config
     from evoctl.rundir import check_new
-    from evoctl.training import Run
+    from evoctl.training import Run, RunGroup
 
-    cfg = load_config(args.config, args.overrides, args.seed)
+    if args.seeds is not None and args.seed is not None:
+        raise UsageError("--seeds: give either --seed or --seeds, not both")
+    overrides = args.overrides + ([f"seeds={args.seeds}"] if args.seeds is not None else [])
+    cfg = load_config(args.config, overrides, args.seed)
+    seeds = f"-s{cfg.seed}" if cfg.seeds is None else "-s" + "-".join(str(s) for s in cfg.seeds)
     run_dir = args.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}" +
-                                          (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + f"-s{cfg.seed}")
+                                          (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + seeds)
     check_new(run_dir)  # before any cluster is started
     from evoctl.runtime.units import units_for
 
     units_for(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
 
     def create():
-        run = Run.create(run_dir, cfg)
+        run = (Run if cfg.seeds is None else RunGroup).create(run_dir, cfg)
         print(f"run directory: {run.dir}")
         return run, None
 
     return _train_loop(cfg, args, create)
 
 
-def _open_run(run_dir):
-    """Open a run at its newest valid checkpoint, saying which bad files were passed over."""
-    from evoctl.training import Run
+def _open_run(run_dir, group: bool = False):
+    """Open a run (with `group`, or a group of seeds) at its newest valid checkpoint, saying which bad files were
+    passed over."""
+    from evoctl.training import Run, open_training_run
 
-    run, state, warnings = Run.open(run_dir)
+    run, state, warnings = (open_training_run if group else Run.open)(run_dir)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return run, state
 
 
 def cmd_resume(args) -> int:
-    run, state = _open_run(args.run_dir)
+    run, state = _open_run(args.run_dir, group=True)
     if state is None:
         if run.checkpoints.list():
             raise UsageError(f"{run.dir}: no valid checkpoint to resume from (nothing was deleted)")

@@ -193,6 +193,7 @@ class Config(_Strict):
     method: Literal[METHODS] = "evocontrol"  # type: ignore[valid-type]
     variant: Literal[VARIANTS] = "full_state"  # type: ignore[valid-type]
     seed: int = 0
+    seeds: list[int] | None = Field(None, description="train these seeds together in one run (replaces seed)")
     env_options: EnvOptions = EnvOptions()
     control: ControlConfig = ControlConfig()
     ppo: PPOConfig = PPOConfig()
@@ -200,6 +201,20 @@ class Config(_Strict):
     service: ServiceConfig = ServiceConfig()
     checkpoint: CheckpointConfig = CheckpointConfig()
     eval: EvalConfig = EvalConfig()
+
+    @field_validator("seeds")
+    @classmethod
+    def _distinct_seeds(cls, v):
+        if v is not None:
+            if not v:
+                raise ValueError("expected at least one seed")
+            if len(set(v)) != len(v):
+                raise ValueError(f"each seed once, got {v}")
+        return v
+
+    def seed_config(self, seed: int) -> "Config":
+        """The config of one seed of a group: an ordinary single-seed run's."""
+        return self.model_copy(update={"seed": seed, "seeds": None})
 
     def to_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)

@@ -72,6 +72,9 @@ def open_run(run_dir: str | Path) -> OpenedRun:
     if not d.is_dir():
         raise RunDirError(f"{d}: no such run directory")
     cfg = read_config(d)
+    if cfg.seeds is not None:
+        seeds = ", ".join(str(d / f"s{s}") for s in cfg.seeds)
+        raise RunDirError(f"{d}: a group of {len(cfg.seeds)} seeds; each is a run of its own: {seeds}")
     units = units_for(cfg)
     ec = units.ec
     loaded, warnings = CheckpointManager(d, keep=1).latest_valid({"state": units.state_shapes()})

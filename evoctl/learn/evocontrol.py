@@ -74,8 +74,9 @@ class EvoControl:
         return min(self.cfg.es.chunk, self.cfg.es.pop_size)
 
     # --- the state machine's transitions ----------------------------------------------------------------------
-    def init(self) -> EvoState:
-        run_key = jax.random.PRNGKey(self.cfg.seed)
+    def init(self, seed=None) -> EvoState:
+        """The state before any unit, for training seed `seed` (default: the config's; a traced int is fine)."""
+        run_key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
         if self.bilevel.beta is not None:
             flat = self.bilevel.beta.init_flat(jax.random.fold_in(run_key, 2))
         else:

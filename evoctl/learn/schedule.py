@@ -108,9 +108,14 @@ class Schedule:
         }
 
 
+def first(x):
+    """A counter as a Python number: the value itself, or a group of seeds' (in lockstep: the first seed's)."""
+    return np.asarray(x).reshape(-1)[0].item()
+
+
 def read_progress(schedule: Schedule, state, also=None):
     """(`schedule.progress` of `state`, a host copy of the pytree `also`) from one device transfer: each separate
-    read of a device scalar is a round trip. `state` may be on the device or on the host."""
+    read of a device scalar is a round trip. `state` may be on the device or on the host, one seed's or a group's."""
     counters = (state.section, state.phase, state.step, state.alpha)
     (section, phase, step, alpha), also = jax.device_get((counters, also))
-    return schedule.progress(int(section), int(phase), int(step), float(alpha)), also
+    return schedule.progress(int(first(section)), int(first(phase)), int(first(step)), float(first(alpha))), also

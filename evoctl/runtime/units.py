@@ -5,6 +5,9 @@ a chunk of members' fitness, PGPE's tell, and the phase changes. Each named unit
 the program cache (evoctl.runtime.programs) and can compile in a background thread while earlier units run
 (evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
 handling many generations, evaluation and the tests all reuse what was compiled once.
+
+A config with `seeds` gets the units of all its seeds at once (evoctl.learn.seeds.SeedBatch): every state, input
+and output then has a leading seed axis, and a fitness is (seeds, members).
 """
 
 from __future__ import annotations
@@ -18,22 +21,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoctl.learn.evocontrol import EvoControl, EvoState
+from evoctl.learn.seeds import SeedBatch
 from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
 
 
 class Units:
     def __init__(self, ec: EvoControl):
         self.ec = ec
-        self.state_shapes = Once(lambda: jax.eval_shape(ec.init))  # the state's structure, traced once
-        self.init = self._unit("init", ec.init)
-        self.ppo_episode_starts = self._unit("ppo_episode_starts", ec.ppo_episode_starts)
-        self.ppo_step = self._unit("ppo_update", ec.ppo_update)
+        self.seeds = None if ec.cfg.seeds is None else tuple(ec.cfg.seeds)
+        algo = ec if self.seeds is None else SeedBatch(ec, self.seeds)  # the same transitions, one or many seeds
+        self.state_shapes = Once(lambda: jax.eval_shape(algo.init))  # the state's structure, traced once
+        self.init = self._unit("init", algo.init)
+        self.ppo_episode_starts = self._unit("ppo_episode_starts", algo.ppo_episode_starts)
+        self.ppo_step = self._unit("ppo_update", algo.ppo_update)
         self.ppo_update = Composed(self.ppo_episode_starts, self.ppo_step)  # (state) -> (state, metrics)
-        self.evaluate_chunk = self._unit("evaluate_chunk", ec.chunk_fitness)
-        self.tell = self._unit("tell", ec.tell)
-        self.start_es = jax.jit(ec.start_es)
-        self.end_section = jax.jit(ec.end_section, static_argnums=(1, 2))
+        self.evaluate_chunk = self._unit("evaluate_chunk", algo.chunk_fitness)
+        self.tell = self._unit("tell", algo.tell)
+        self.start_es = jax.jit(algo.start_es)
+        self.end_section = jax.jit(algo.end_section, static_argnums=(1, 2))
+        self.generation_inputs = jax.jit(algo.es_inputs)  # on the device
         self._background: list = []
+
+    @property
+    def fitness_shape(self) -> tuple[int, ...]:
+        """A generation's fitness: (pop_size,), or (seeds, pop_size)."""
+        pop = self.ec.cfg.es.pop_size
+        return (pop,) if self.seeds is None else (len(self.seeds), pop)
 
     def _unit(self, name: str, fn) -> BackgroundCompiled:
         """A compiled unit whose lowered program is cached on disk under its name and this config."""
@@ -70,12 +83,12 @@ class Units:
         if schedule.evocontrol and schedule.generations > 0:
             if evaluate:
                 def chunk_args():
-                    x = jax.eval_shape(self.ec.es_inputs, state())
+                    x = jax.eval_shape(self.generation_inputs, state())
                     indices = jax.ShapeDtypeStruct((self.ec.chunk_size,), jnp.int32)
                     return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
 
                 started.append(self.evaluate_chunk.compile_in_background(chunk_args))
-            fitness = jax.ShapeDtypeStruct((self.ec.cfg.es.pop_size,), jnp.float32)
+            fitness = jax.ShapeDtypeStruct(self.fitness_shape, jnp.float32)
             started.append(self.tell.compile_in_background(lambda: (state(), fitness)))
 
     def wait_for_compiles(self) -> None:
@@ -88,19 +101,19 @@ class Units:
     # --- population fitness -------------------------------------------------------------------------------------
     def es_inputs(self, state: EvoState) -> dict:
         """This generation's `EvoControl.es_inputs` on the host (numpy: cheap to ship to workers)."""
-        return jax.device_get(self.ec.es_inputs(state))
+        return jax.device_get(self.generation_inputs(state))
 
     def slice_fitness(self, inputs: dict, start: int, count: int) -> np.ndarray:
-        """Fitness of members [start, start + count), on the host. Members go through in fixed-size chunks (the last
-        one padded) so a member's arithmetic never depends on which slice it came in: results are bitwise the same
-        however the population is split."""
+        """Fitness of members [start, start + count) (of every seed), on the host. Members go through in fixed-size
+        chunks (the last one padded) so a member's arithmetic never depends on which slice it came in: results are
+        bitwise the same however the population is split."""
         chunks = jax.device_get(self._chunk_fitness(inputs, start, count))  # one read for all the chunks
-        return np.concatenate(chunks) if chunks else np.zeros((0,), np.float32)
+        return np.concatenate(chunks, axis=-1) if chunks else np.zeros(self.fitness_shape[:-1] + (0,), np.float32)
 
     def population_fitness(self, inputs: dict) -> jax.Array:
         """The whole generation's fitness, left on the device."""
         chunks = self._chunk_fitness(inputs, 0, self.ec.cfg.es.pop_size)
-        return chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks)
+        return chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks, axis=-1)
 
     def _chunk_fitness(self, inputs: dict, start: int, count: int) -> list[jax.Array]:
         chunk = self.ec.chunk_size
@@ -112,7 +125,7 @@ class Units:
             fit = self.evaluate_chunk(
                 inputs["center"], inputs["std"], inputs["gen_key"], idx, inputs["rho_params"], inputs["alpha"]
             )
-            out.append(fit if n == chunk else fit[:n])
+            out.append(fit if n == chunk else fit[..., :n])
         return out
 
 

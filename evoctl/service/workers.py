@@ -141,6 +141,7 @@ class ESWorkerPool:
     def __init__(self, cfg, workers=None, num_gpus: float | None = None):
         self.cfg = cfg
         self.pop_size, self.chunk = cfg.es.pop_size, cfg.es.chunk
+        self.fitness_shape = (self.pop_size,) if cfg.seeds is None else (len(cfg.seeds), self.pop_size)
         self.setting = cfg.service.workers if workers is None else workers
         self.worker_timeout_s = cfg.service.worker_timeout_s
         self.no_worker_timeout_s = cfg.service.no_worker_timeout_s
@@ -258,7 +259,7 @@ class ESWorkerPool:
     def _farm(self, ref: ray.ObjectRef, slices: list[_Slice]) -> tuple[np.ndarray, int, int]:
         """Hand out the slices to ready workers, one at a time each, until every member has its fitness; a slice
         whose worker dies or hangs goes back in the queue. Returns (fitness, tasks submitted, workers that answered)."""
-        fitness = np.empty(self.pop_size, np.float32)
+        fitness = np.empty(self.fitness_shape, np.float32)
         todo = deque(slices)
         running: dict[ray.ObjectRef, tuple[_Worker, _Slice, float]] = {}  # task -> (worker, slice, deadline)
         tasks, answered = 0, set()
@@ -291,7 +292,7 @@ class ESWorkerPool:
                     continue
                 w, s, _ = running.pop(r)
                 try:
-                    fitness[s.start:s.start + s.count] = ray.get(r)
+                    fitness[..., s.start:s.start + s.count] = ray.get(r)  # every seed's members of the slice
                     answered.add(w)
                 except LOST as err:
                     requeue(w, s, _one_line(err))

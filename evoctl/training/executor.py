@@ -21,7 +21,7 @@ class Executor(Protocol):
     local_units: frozenset[str]
 
     def evaluate(self, state: EvoState) -> jax.Array | np.ndarray:
-        """Fitness (pop_size,) of the generation `state` is at."""
+        """Fitness of the generation `state` is at: (pop_size,), or (seeds, pop_size) for a group of seeds."""
 
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         """`state` after one PPO update, and the update's metrics."""
@@ -42,7 +42,7 @@ class InProcessExecutor:
         self.units = units
 
     def evaluate(self, state: EvoState) -> jax.Array:
-        return self.units.population_fitness(self.units.ec.es_inputs(state))
+        return self.units.population_fitness(self.units.generation_inputs(state))
 
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         return self.units.ppo_update(state)

@@ -13,15 +13,16 @@ import jax
 import jax.numpy as jnp
 
 from evoctl.learn.evocontrol import EvoState
-from evoctl.learn.schedule import DONE, PPO_PHASE
+from evoctl.learn.schedule import DONE, PPO_PHASE, first
 from evoctl.runtime.units import Units
 from evoctl.training.executor import Executor, InProcessExecutor
 
 
 def counters(state: EvoState) -> tuple[int, int, int]:
-    """(section, phase, step) as Python ints, in one transfer from the device."""
+    """(section, phase, step) as Python ints, in one transfer from the device (a group's seeds move in lockstep:
+    the first seed's)."""
     section, phase, step = jax.device_get((state.section, state.phase, state.step))
-    return int(section), int(phase), int(step)
+    return first(section), first(phase), first(step)
 
 
 def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, int, int] | None = None):

@@ -36,16 +36,29 @@ def scalars(metrics: dict) -> dict:
     return out
 
 
+def logged_values(values: dict, info: dict, extra: dict, wall_time: float) -> dict:
+    """A unit's row in the metrics: its own values, where the run stands, and the executor's numbers."""
+    logged = dict(values)
+    if logged.get("episodes", 1.0) == 0.0:  # no episode ended in this rollout: no return to report
+        logged.pop("returned_episode_return", None)
+    logged.update(alpha=info["alpha"], env_steps=info["env_steps"], wall_time=wall_time, section=info["section"])
+    logged.update(extra)
+    return logged
+
+
 class Run:
     def __init__(self, run_dir: str | Path, cfg: Config):
         self.dir = Path(run_dir)
         self.cfg = cfg
         self.units = units_for(cfg)
         self.ec = self.units.ec
-        self.checkpoints = CheckpointManager(self.dir, keep=cfg.checkpoint.keep)
+        self.checkpoints = self._checkpoint_manager()
         self.wall_before = 0.0  # wall time of earlier sessions of this run (resume)
         self._writer: ThreadPoolExecutor | None = None  # writes the training loop's checkpoints, one at a time
         self._pending: Future | None = None
+
+    def _checkpoint_manager(self) -> CheckpointManager:
+        return CheckpointManager(self.dir, keep=self.cfg.checkpoint.keep)
 
     # --- starting and resuming ----------------------------------------------------------------------------------
     @classmethod
@@ -103,6 +116,18 @@ class Run:
             return info["step"] % self.cfg.checkpoint.ppo_every == 0
         return False
 
+    # --- metrics ------------------------------------------------------------------------------------------------
+    def _metrics_logger(self, units_done: int) -> MetricsLogger:
+        """The run's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
+        return MetricsLogger(self.dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+
+    def _record(self, logger, kind: str, info: dict, host_metrics: dict, extra: dict, wall_time: float) -> dict:
+        """Log a unit's metrics (PPO updates, generations and section ends); returns them as plain floats."""
+        values = scalars(host_metrics)
+        if kind in ("ppo", "es", "section"):
+            logger.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
+        return values
+
     # --- the loop -----------------------------------------------------------------------------------------------
     def train(self, state: EvoState | None = None, executor: Executor | None = None,
               progress: Callable[[dict], None] | None = None) -> EvoState:
@@ -124,24 +149,15 @@ class Run:
             state = self.units.init()
             self.save_in_background(state, 0.0)
         info = self.progress(state)
-        done = info["units_done"]
-        metrics = MetricsLogger(self.dir, truncate_after={"ppo": done, "es": done, "section": done})
+        metrics = self._metrics_logger(info["units_done"])
         try:
             while info["phase"] != PHASE_NAMES[DONE]:
                 at = (info["section"], PHASE_OF_NAME[info["phase"]], info["step"])
                 state, kind, unit_metrics = advance(self.units, state, executor, at)
                 # One transfer a unit for the counters and the metrics together.
                 info, host_metrics = read_progress(self.ec.schedule, state, unit_metrics)
-                values = scalars(host_metrics)
-                if kind in ("ppo", "es", "section"):
-                    logged = dict(values)
-                    if logged.get("episodes", 1.0) == 0.0:  # no episode ended in this rollout: no return to report
-                        logged.pop("returned_episode_return", None)
-                    logged.update(alpha=info["alpha"], env_steps=info["env_steps"], wall_time=wall(),
-                                  section=info["section"])
-                    if kind == "es":
-                        logged.update(executor.metrics())
-                    metrics.log(kind, info["units_done"], logged)
+                extra = executor.metrics() if kind == "es" else {}
+                values = self._record(metrics, kind, info, host_metrics, extra, wall())
                 if self._should_checkpoint(info, kind):
                     self.save_in_background(state, wall())
                     metrics.flush()

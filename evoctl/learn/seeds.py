@@ -1,0 +1,58 @@
+"""Algorithm 2 for several training seeds at once: each of EvoControl's transitions vmapped over a leading seed
+axis of the state (as PureJaxRL trains many seeds by vmapping its `train`).
+
+The seeds share one schedule, so their states move in lockstep: the same section, phase and step at every unit,
+and one compiled program runs them all. Seed s's state is `seed_state(state, s)`, an ordinary single-seed
+EvoState (its run key is PRNGKey(seed), as in a run trained alone).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from evoctl.learn.evocontrol import EvoControl, EvoState
+
+
+@dataclass(frozen=True, eq=False)
+class SeedBatch:
+    ec: EvoControl
+    seeds: tuple[int, ...]
+
+    def init(self) -> EvoState:
+        return jax.vmap(self.ec.init)(jnp.asarray(self.seeds, jnp.int32))
+
+    def ppo_episode_starts(self, state: EvoState) -> tuple:
+        return jax.vmap(self.ec.ppo_episode_starts)(state)
+
+    def ppo_update(self, state: EvoState, starts: tuple):
+        return jax.vmap(self.ec.ppo_update)(state, starts)
+
+    def start_es(self, state: EvoState) -> EvoState:
+        return jax.vmap(self.ec.start_es)(state)
+
+    def es_inputs(self, state: EvoState) -> dict:
+        return jax.vmap(self.ec.es_inputs)(state)
+
+    def chunk_fitness(self, center, std, gen_key, indices, rho_params, alpha) -> jax.Array:
+        """(seeds, len(indices)): the same member indices of every seed's own generation."""
+        return jax.vmap(self.ec.chunk_fitness, in_axes=(0, 0, 0, None, 0, 0))(center, std, gen_key, indices,
+                                                                               rho_params, alpha)
+
+    def tell(self, state: EvoState, fitness: jax.Array):
+        return jax.vmap(self.ec.tell)(state, fitness)
+
+    def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
+        return jax.vmap(lambda s: self.ec.end_section(s, evolved, done))(state)
+
+
+def seed_state(state, i: int):
+    """Seed i's state (or metrics) out of a batched pytree."""
+    return jax.tree_util.tree_map(lambda x: x[i], state)
+
+
+def stack(states: list):
+    """Single-seed states (or metrics) stacked into a batched pytree."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)

@@ -1,0 +1,126 @@
+"""Several training seeds in one run: one process steps them together (evoctl.learn.seeds), and each seed keeps an
+ordinary run directory of its own.
+
+RUN_DIR/
+  config.yaml   the group's config (its `seeds` list)
+  s<seed>/      one ordinary run directory per seed (evoctl.rundir): its config (seed = that seed, no seeds list),
+                checkpoints and metrics, so `evoctl eval`, `report` and the checkpoint readers work on a seed alone
+
+A group checkpoint is each seed's checkpoint of the same unit. A group resumes from the newest unit every seed has
+a valid checkpoint of (a run stopped while writing them has one seed ahead), so each seed keeps at least two.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from evoctl import rundir
+from evoctl.config import Config
+from evoctl.io.checkpoint import CheckpointError, CheckpointManager, load_checkpoint, read_metadata
+from evoctl.io.metrics import MetricsLogger
+from evoctl.learn.evocontrol import EvoState
+from evoctl.learn.schedule import ES_PHASE, PHASE_NAMES
+from evoctl.learn.seeds import seed_state, stack
+from evoctl.training.run import Run, logged_values, scalars
+
+
+def seed_dir(run_dir: Path, seed: int) -> Path:
+    return Path(run_dir) / f"s{seed}"
+
+
+def is_group(run_dir: str | Path) -> bool:
+    """Whether `run_dir` holds a group of seeds (its config has a seeds list)."""
+    path = Path(run_dir) / "config.yaml"
+    try:
+        return rundir.read_config(Path(run_dir)).seeds is not None if path.is_file() else False
+    except Exception:  # noqa: BLE001 - not a readable group: opened as a single run, which says what is wrong
+        return False
+
+
+class _SeedLoggers:
+    """The group's metrics: one logger per seed, in step."""
+
+    def __init__(self, loggers: list[MetricsLogger]):
+        self.loggers = loggers
+
+    def flush(self) -> None:
+        for m in self.loggers:
+            m.flush()
+
+    def close(self) -> None:
+        for m in self.loggers:
+            m.close()
+
+
+class RunGroup(Run):
+    def __init__(self, run_dir: str | Path, cfg: Config):
+        self.seeds = tuple(cfg.seeds)
+        self.seed_cfgs = [cfg.seed_config(s) for s in self.seeds]
+        super().__init__(run_dir, cfg)
+
+    def _checkpoint_manager(self) -> CheckpointManager:
+        keep = max(self.cfg.checkpoint.keep, 2)
+        self.seed_checkpoints = [CheckpointManager(seed_dir(self.dir, s), keep=keep) for s in self.seeds]
+        return self.seed_checkpoints[0]
+
+    @classmethod
+    def create(cls, run_dir: str | Path, cfg: Config) -> "RunGroup":
+        d = rundir.create(run_dir, cfg)
+        for s in cfg.seeds:
+            rundir.create(seed_dir(d, s), cfg.seed_config(s))
+        return cls(d, cfg)
+
+    @classmethod
+    def open(cls, run_dir: str | Path) -> tuple["RunGroup", EvoState | None, list[str]]:
+        """The group at the newest unit every seed has a valid checkpoint of; (group, state or None, warnings)."""
+        d = Path(run_dir)
+        group = cls(d, rundir.read_config(d))
+        template = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                                          group.units.state_shapes())  # one seed's state
+        files = [{m.counter_of(p): p for p in m.list()} for m in group.seed_checkpoints]
+        warnings = []
+        for counter in sorted(set.intersection(*(set(f) for f in files)), reverse=True):
+            try:
+                loaded = [load_checkpoint(f[counter], {"state": template}) for f in files]
+            except CheckpointError as err:
+                warnings.append(f"skipped unit {counter} of the group: {err}")
+                continue
+            states = [jax.tree_util.tree_map(jax.numpy.asarray, groups["state"]) for groups, _ in loaded]
+            meta = read_metadata(files[0][counter])
+            group.wall_before = float(meta.get("progress", {}).get("wall_time", 0.0))
+            return group, stack(states), warnings
+        return group, None, warnings
+
+    def _write(self, state: EvoState, wall_time: float) -> Path:
+        host = jax.device_get(state)
+        progress = self.progress(host)
+        progress["wall_time"] = wall_time
+        last = None
+        for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints)):
+            one = seed_state(host, i)
+            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress}
+            score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
+            last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
+        return last
+
+    def _metrics_logger(self, units_done: int) -> _SeedLoggers:
+        truncate = {"ppo": units_done, "es": units_done, "section": units_done}
+        return _SeedLoggers([MetricsLogger(seed_dir(self.dir, s), truncate_after=truncate) for s in self.seeds])
+
+    def _record(self, logger: _SeedLoggers, kind: str, info: dict, host_metrics: dict, extra: dict,
+                wall_time: float) -> dict:
+        """Each seed's metrics in its own run directory; returns their mean over the seeds (for progress)."""
+        per_seed = [scalars(seed_state(host_metrics, i)) for i in range(len(self.seeds))]
+        if kind in ("ppo", "es", "section"):
+            for values, m in zip(per_seed, logger.loggers):
+                m.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
+        shared = set.intersection(*(set(v) for v in per_seed)) if per_seed else set()
+        return {k: float(np.mean([v[k] for v in per_seed])) for k in shared}
+
+
+def open_training_run(run_dir: str | Path) -> tuple[Run, EvoState | None, list[str]]:
+    """A run or a group of seeds, at its newest valid checkpoint: (run, state or None, warnings)."""
+    return (RunGroup if is_group(run_dir) else Run).open(run_dir)

@@ -1,0 +1,139 @@
+"""Several training seeds in one run: each seed is the run it would be alone (to float32 rounding on a CPU), a group
+killed and resumed is the same bits as uninterrupted, Ray's worker count changes nothing, bad input is one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+import ray
+
+from evoctl.cli import main
+from evoctl.config import load_config
+from evoctl.io.metrics import read_metrics
+from evoctl.learn.seeds import seed_state
+from evoctl.runtime.units import units_for
+from evoctl.service.driver import RayExecutor
+from evoctl.service.learner import RemoteLearner
+from evoctl.service.workers import ESWorkerPool
+from evoctl.training import Run, RunGroup, run_to_end
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "configs" / "tiny.yaml"
+SEEDS = [0, 1, 2]
+READY_S = 300
+
+pytestmark = pytest.mark.timeout(900)
+
+
+class Kill(Exception):
+    pass
+
+
+def leaves(state) -> list[np.ndarray]:
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+
+
+def assert_same_bits(a, b) -> None:
+    la, lb = leaves(a), leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(TINY, [f"seeds={SEEDS}"])
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(cfg, tmp_path_factory):
+    run = RunGroup.create(tmp_path_factory.mktemp("group") / "run", cfg)
+    return run, run.train()
+
+
+def test_each_seed_of_a_group_is_that_seed_trained_alone(cfg, uninterrupted):
+    """The batched program is not the single-seed one, so a CPU's float32 rounding may differ (measured on the tiny
+    config: PPO's parameters and env states to a few 1e-8 of their scale, the ES state bitwise). Every float leaf
+    agrees to 1e-5 of its scale, every integer, key and counter exactly."""
+    _, group = uninterrupted
+    for i, seed in enumerate(SEEDS):
+        if seed == 1:
+            continue  # two seeds suffice: the first and one whose key differs from the config's default seed
+        alone = run_to_end(units_for(cfg.seed_config(seed)))
+        for x, y in zip(leaves(seed_state(group, i)), leaves(alone)):
+            assert x.dtype == y.dtype and x.shape == y.shape
+            if x.dtype.kind == "f" and x.size:
+                finite = np.isfinite(y)
+                assert np.array_equal(np.isfinite(x), finite)
+                scale = max(1.0, float(np.abs(y[finite]).max(initial=0.0)))
+                assert float(np.abs(x[finite] - y[finite]).max(initial=0.0)) <= 1e-5 * scale
+            else:
+                assert np.array_equal(x, y)
+    assert int(group.phase[0]) == 2 and not np.array_equal(np.asarray(group.beta_flat[0]), np.asarray(group.beta_flat[2]))
+
+
+def test_each_seed_has_an_ordinary_run_directory(cfg, uninterrupted):
+    run, group = uninterrupted
+    for i, seed in enumerate(SEEDS):
+        alone, state, warnings = Run.open(run.dir / f"s{seed}")
+        assert not warnings and alone.cfg.seed == seed and alone.cfg.seeds is None
+        assert_same_bits(state, seed_state(group, i))
+        assert read_metrics(alone.dir, "es", "fitness_mean")
+    assert main(["eval", str(run.dir / "s2"), "--episodes", "4"]) == 0
+
+
+@pytest.mark.parametrize("kill_after_units", [3, 9])
+def test_a_group_killed_and_resumed_is_the_uninterrupted_group(cfg, uninterrupted, tmp_path, kill_after_units):
+    """Killed mid-run, and once more with one seed's newest checkpoint missing (a kill while the seeds' checkpoints
+    were being written): resumed from the newest unit every seed has, the same bits."""
+    _, reference = uninterrupted
+    run = RunGroup.create(tmp_path / "run", cfg)
+    count = {"n": 0}
+
+    def progress(info):
+        count["n"] += 1
+        if count["n"] == kill_after_units:
+            raise Kill
+
+    with pytest.raises(Kill):
+        run.train(progress=progress)
+    newest = run.seed_checkpoints[1].list()[-1]
+    newest.unlink()  # seed 1 is one checkpoint behind the others
+    resumed, state, warnings = RunGroup.open(run.dir)
+    assert state is not None and not warnings
+    assert resumed.progress(state)["units_done"] < run.seed_checkpoints[0].counter_of(run.seed_checkpoints[0].list()[-1])
+    assert_same_bits(reference, resumed.train(state))
+
+
+def test_ray_workers_give_a_groups_in_process_bits(tmp_path):
+    cfg = load_config(TINY, ["seeds=[3, 4]"])
+    reference = run_to_end(units_for(cfg))
+    ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False)
+    try:
+        pool = ESWorkerPool(cfg, workers=2)
+        learner = RemoteLearner(cfg, gpu=False)
+        try:
+            assert pool.wait_ready(2, READY_S) == 2
+            for n in (1, 2):
+                pool.scale(n)
+                final = RunGroup.create(tmp_path / f"w{n}", cfg).train(executor=RayExecutor(pool, learner))
+                assert_same_bits(reference, final)
+        finally:
+            pool.close()
+            learner.close()
+    finally:
+        ray.shutdown()
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--seeds", "1", "1"], "seeds"),
+    (["--seeds", "1", "--seed", "2"], "--seeds"),
+    (["--set", "seeds=[]"], "seeds"),
+])
+def test_bad_seeds_are_one_line_and_exit_2(args, field, tmp_path, capsys):
+    assert main(["train", str(TINY), "--run-dir", str(tmp_path / "run"), "--in-process", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(f"evoctl: error: {field}") and not (tmp_path / "run").exists()
