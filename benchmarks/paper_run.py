@@ -1,7 +1,7 @@
 """The whole run, end to end, as a user starts it: `evoctl train CONFIG --in-process`, timed from process start to
 exit, with a cold and then a warm JAX compilation cache, and the wall time split by where it went.
 
-    python benchmarks/paper_run.py [--config configs/reacher1d.yaml] [--set es.pop_size=64 ...]
+    python benchmarks/paper_run.py [--config configs/reacher1d.yaml] [--set es.pop_size=64 | seeds=[0,1,2] ...]
                                    [--runs cold warm] [--out benchmarks/results] [--keep-runs DIR]
 
 Per run (from the run's metrics.parquet, whose rows carry unix timestamps, and the `wall_time` metric, which
@@ -34,8 +34,10 @@ from evoctl.io.metrics import read_metrics_table  # noqa: E402
 
 
 def unit_times(run_dir: Path) -> dict:
-    """Per-unit wall times from the metrics: a unit's time is the gap between its row and the previous row."""
-    rows = read_metrics_table(run_dir).to_pylist()
+    """Per-unit wall times from the metrics: a unit's time is the gap between its row and the previous row. A group
+    of seeds (`--set seeds=[...]`) logs each unit once per seed, at the same time: the first seed's are read."""
+    seeds = sorted(run_dir.glob("s*/metrics.parquet"))
+    rows = read_metrics_table(seeds[0].parent if seeds else run_dir).to_pylist()
     by_unit: dict[tuple, dict] = {}
     for r in rows:
         by_unit.setdefault((r["kind"], r["step"]), {"kind": r["kind"], "unix": r["wall_time"]})[r["name"]] = r["value"]
