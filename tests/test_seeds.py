@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 import ray
 
 from evoctl.cli import main
+from bits import assert_same_bits, leaves
+
 from evoctl.config import load_config
 from evoctl.io.metrics import read_metrics
 from evoctl.learn.seeds import seed_state
@@ -30,17 +31,6 @@ pytestmark = pytest.mark.timeout(900)
 
 class Kill(Exception):
     pass
-
-
-def leaves(state) -> list[np.ndarray]:
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-
-
-def assert_same_bits(a, b) -> None:
-    la, lb = leaves(a), leaves(b)
-    assert len(la) == len(lb)
-    for x, y in zip(la, lb):
-        assert x.dtype == y.dtype and np.array_equal(x, y)
 
 
 @pytest.fixture(scope="module")

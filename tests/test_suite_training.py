@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 import ray
+
+from bits import assert_same_bits
 
 from evoctl.config import load_config
 from evoctl.io.metrics import read_metrics
@@ -23,19 +24,6 @@ OVERRIDES = ["env=inverted_pendulum", "control.episode_steps=200"]
 READY_S = 300
 
 pytestmark = pytest.mark.timeout(900)
-
-
-def leaves(state) -> list[np.ndarray]:
-    import jax
-
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
-
-
-def assert_same_bits(a, b) -> None:
-    la, lb = leaves(a), leaves(b)
-    assert len(la) == len(lb)
-    for x, y in zip(la, lb):
-        assert x.dtype == y.dtype and np.array_equal(x, y)
 
 
 class Kill(Exception):
