@@ -86,8 +86,11 @@ def plan(table: str, only: list[str] | None, kps: list[float] | None = None, env
         if table in ("4", "all"):
             jobs.append((f"t4-safety_reacher-{name}", ["env=safety_reacher", *ov]))
         if table in ("5", "all"):
+            # The paper's sweep varies Kp alone, keeping the Kd tuned at Kp = 1 (`kdtuned`); the earlier cells of
+            # this table, named without it, derived Kd at each Kp (Kd ~ sqrt(Kp)): a labelled extra row.
             for kp in (kps or TABLE5_KP) if name not in KP_FREE else [1.0]:
-                jobs.append((f"t5-reacher1d-kp{kp:g}-{name}", ["env=reacher1d", *ov, f"control.kp={kp}"]))
+                jobs.append((f"t5-reacher1d-kp{kp:g}-kdtuned-{name}",
+                             ["env=reacher1d", *ov, f"control.kp={kp}", "control.kd_at_kp=1.0"]))
     return jobs
 
 
@@ -144,8 +147,12 @@ def main(argv=None) -> int:
         train_s = time.monotonic() - t
         for i, seed in enumerate(seeds):
             ec = EvoControl.from_config(cfg.seed_config(seed), bilevel=run.ec.bilevel)
-            returns = evaluate_returns(ec, seed_state(state, i), cfg.eval.episodes, cfg.eval.seed)
-            row = summary(ec, returns)
+            one = seed_state(state, i)
+            returns = evaluate_returns(ec, one, cfg.eval.episodes, cfg.eval.seed, final_alpha="section")
+            row = summary(ec, returns, "section")
+            if cfg.method == "evocontrol":  # Algorithm 2's last alpha <- 0 too, from the same trained state
+                zero = summary(ec, evaluate_returns(ec, one, cfg.eval.episodes, cfg.eval.seed, final_alpha="zero"), "zero")
+                row["alpha_zero"] = {k: zero[k] for k in ("mean_return", "ci95", "std_return", "returns")}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"))
             with log_path.open("a") as f:

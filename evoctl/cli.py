@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default eval.episodes = 128)")
     e.add_argument("--json", action="store_true", help="print one JSON object on the last line of stdout")
     e.add_argument("--eval-seed", type=int, default=None, help="seed of the evaluation episodes (default eval.seed)")
+    e.add_argument("--final-alpha", choices=["section", "zero"], default=None,
+                   help="the controller's alpha: the last section's, or 0 (beta_NN alone); default eval.final_alpha")
 
     rp = sub.add_parser("report", help="tables and plots over several runs")
     rp.add_argument("run_dirs", nargs="+")
@@ -193,14 +195,15 @@ def cmd_eval(args) -> int:
     if episodes <= 0:
         raise UsageError("--episodes: must be positive")
     seed = run.cfg.eval.seed if args.eval_seed is None else args.eval_seed
-    returns = evaluate_returns(run.ec, state, episodes, seed)
-    result = summary(run.ec, returns)
+    returns = evaluate_returns(run.ec, state, episodes, seed, final_alpha=args.final_alpha)
+    result = summary(run.ec, returns, args.final_alpha)
     result["run_dir"] = str(run.dir)
     result["progress"] = run.progress(state)
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{result['env']} {result['method']} {result['variant'] or ''}: mean return "
+        alpha = f" at alpha = {result['alpha']:g}" if run.cfg.method == "evocontrol" else ""
+        print(f"{result['env']} {result['method']} {result['variant'] or ''}{alpha}: mean return "
               f"{result['mean_return']:.3f} +- {result['ci95']:.3f} (95% CI, {episodes} episodes)")
     return 0
 

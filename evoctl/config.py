@@ -90,9 +90,11 @@ class ControlConfig(_Strict):
     kp: float | list[float] = Field(1.0, description="proportional gain (per joint or one for all)")
     kd: float | list[float] | None = Field(None, description="derivative gain; None derives it from damping_ratio")
     damping_ratio: float = Field(1.0, gt=0, description="zeta for the Kd rule (1 = critically damped)")
+    kd_at_kp: float | list[float] | None = Field(
+        None, description="derive Kd at this Kp instead of kp (Table 5 varies Kp alone, keeping the Kd tuned at Kp = 1)")
     max_velocity: float = Field(3.14159265, gt=0, description="rad/s of a velocity target at |a| = 1")
 
-    @field_validator("kp", "kd")
+    @field_validator("kp", "kd", "kd_at_kp")
     @classmethod
     def _non_negative(cls, v):
         values = v if isinstance(v, list) else [v]
@@ -139,7 +141,9 @@ class ESConfig(_Strict):
     init_std: float = Field(0.1, gt=0)
     std_max_change: float = Field(0.2, ge=0)
     anneal: Literal["linear", "none"] = "linear"
-    pick: Literal["best", "center"] = "best"
+    pick: Literal["best", "center"] = Field(
+        "center", description="beta_NN after a section (Algorithm 2 line 19's best parameter set): the PGPE centre, as "
+        "EvoJAX's best_params the paper used, or `best`, the best noisy member of the section's generations")
     hidden: int = Field(256, gt=0, description="width of beta_NN's 3 tanh layers")
     chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible); one call per generation on a GPU, smaller on CPU")
 
@@ -186,6 +190,9 @@ class CheckpointConfig(_Strict):
 class EvalConfig(_Strict):
     episodes: int = Field(128, gt=0, description="appendix H: 128 rollouts with distinct seeds")
     seed: int = Field(1_000_003, description="evaluation episodes' seed: the same episodes for every run")
+    final_alpha: Literal["section", "zero"] = Field(
+        "section", description="the evaluated controller's alpha: the last section's (1/K, what it was evolved at) "
+        "or 0 (Algorithm 2's final alpha <- 1 - K/K: beta_NN alone); both come from the same trained state")
 
 
 class Config(_Strict):

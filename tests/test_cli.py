@@ -122,6 +122,29 @@ def trained_run(tmp_path_factory):
     return run_dir
 
 
+def test_eval_final_alpha_zero_is_beta_nn_alone_and_section_the_last_sections_blend(trained_run, capsys):
+    """One trained state, two controllers: `section` is the state's own blend (alpha = 1/K), bitwise as evaluating
+    BetaParams(beta_flat, state.alpha) directly; `zero` is beta_NN alone."""
+    from evoctl.control.bilevel import BetaParams
+    from evoctl.eval.evaluate import evaluate_returns
+
+    run, state, _ = Run.open(trained_run)
+    ec = run.ec
+    section = evaluate_returns(ec, state, 8, 5, final_alpha="section")
+    zero = evaluate_returns(ec, state, 8, 5, final_alpha="zero")
+    assert float(state.alpha) == 0.25 and np.array_equal(section, evaluate_returns(ec, state, 8, 5))
+    for alpha, got in ((state.alpha, section), (np.float32(0.0), zero)):
+        beta = BetaParams(state.beta_flat, alpha)
+        policy, params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
+        keys = jax.random.split(jax.random.PRNGKey(5), 8)
+        direct = jax.jit(jax.vmap(lambda k: ec.bilevel.episode_return(k, policy, params, beta)))(keys)
+        np.testing.assert_allclose(got, np.asarray(direct), rtol=1e-5)
+    assert not np.allclose(section, zero)
+    assert main(["eval", str(trained_run), "--episodes", "8", "--json", "--final-alpha", "zero"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["alpha"] == 0.0 and result["final_alpha"] == "zero"
+
+
 def test_train_refuses_a_non_empty_run_dir(trained_run, capsys):
     assert main(["train", TINY, "--run-dir", str(trained_run), "--in-process"]) == 2
     assert "not empty" in capsys.readouterr().err

@@ -176,6 +176,18 @@ def test_derive_kd_matches_closed_form(env_name, request):
         pd.make_gains(env.joints, 1.0, kd=-0.1)
 
 
+def test_table5_sweep_varies_kp_alone_under_the_papers_definition(reacher):
+    """Table 5 keeps the Kd tuned at Kp = 1 (control.kd_at_kp = 1) while Kp varies; without it Kd follows sqrt(Kp)."""
+    kps = (0.001, 0.1, 1.0, 10.0)
+    tuned = pd.make_gains(reacher.joints, 1.0).kd
+    for kp in kps:
+        g = pd.make_gains(reacher.joints, kp, kd_at_kp=1.0)
+        assert g.kp[0] == np.float32(kp) and np.array_equal(g.kd, tuned)
+        np.testing.assert_allclose(pd.make_gains(reacher.joints, kp).kd, tuned * np.sqrt(kp), rtol=1e-6)
+    cfg = from_dict({"control": {"kp": 0.1, "kd_at_kp": 1.0}})
+    assert np.array_equal(build_bilevel(cfg).gains.kd, tuned)
+
+
 # --- 3. the alpha blend ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("variant", ["full_state", "learned_gains"])
 def test_alpha_one_reproduces_pure_pd_bitwise(variant, beta_bls, beta_traces, pd_bl, pd_result, keys):

@@ -99,7 +99,7 @@ def test_at_alpha_one_beta_nn_cannot_change_the_rollout(units, es_state):
 
 
 def test_pick_best_takes_the_best_member_and_center_the_centre():
-    best_ec = units_for(tiny("es.sections=2"))
+    best_ec = units_for(tiny("es.sections=2", "es.pick=best"))
     center_ec = units_for(tiny("es.sections=2", "es.pick=center"))
     for ec_, pick in ((best_ec, "best"), (center_ec, "center")):
         state = ec_.init()

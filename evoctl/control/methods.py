@@ -36,7 +36,7 @@ def decision_period(cfg) -> int:
 def build_bilevel(cfg, env=None) -> BiLevel:
     env = env if env is not None else make_env(cfg)
     c = cfg.control
-    gains = pd.make_gains(env.joints, c.kp, c.kd, c.damping_ratio)
+    gains = pd.make_gains(env.joints, c.kp, c.kd, c.damping_ratio, c.kd_at_kp)
     beta = None
     if cfg.method == "evocontrol":
         beta = lowlevel.BetaNet(cfg.variant, int(env.observation_size), env.joints, hidden=cfg.es.hidden)

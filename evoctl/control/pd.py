@@ -55,13 +55,16 @@ def _per_joint(name: str, value, n: int) -> np.ndarray:
     return np.broadcast_to(arr.reshape(-1), (n,)).copy()
 
 
-def make_gains(joints: JointSpec, kp, kd=None, damping_ratio: float = 1.0) -> Gains:
+def make_gains(joints: JointSpec, kp, kd=None, damping_ratio: float = 1.0, kd_at_kp=None) -> Gains:
+    """Gains per joint. Without `kd`, Kd is derived from the damping ratio at Kp (or at `kd_at_kp`: a Kd tuned for
+    one Kp and kept while Kp varies)."""
     n = joints.n
     kp_arr = _per_joint("kp", kp, n)
     if not np.all(np.isfinite(kp_arr) & (kp_arr >= 0)):
         raise ValueError("kp must be finite and non-negative")
     if kd is None:
-        kd_arr = derive_kd(joints, kp_arr, damping_ratio)
+        kd_kp = kp_arr if kd_at_kp is None else _per_joint("kd_at_kp", kd_at_kp, n)
+        kd_arr = derive_kd(joints, kd_kp, damping_ratio)
     else:
         kd_arr = _per_joint("kd", kd, n)
     if not np.all(np.isfinite(kd_arr) & (kd_arr >= 0)):

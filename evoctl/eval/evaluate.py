@@ -37,10 +37,12 @@ def episode_keys(seed: int, episodes: int) -> jax.Array:
     return jax.random.split(jax.random.PRNGKey(seed), episodes)
 
 
-def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, batch: int = 128) -> np.ndarray:
-    """Returns of `episodes` episodes, evaluated in fixed-size batches (one compiled shape)."""
+def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, batch: int = 128,
+                     final_alpha: str | None = None) -> np.ndarray:
+    """Returns of `episodes` episodes, evaluated in fixed-size batches (one compiled shape). `final_alpha`: the
+    evaluated controller's alpha (`section` or `zero`; default the config's `eval.final_alpha`)."""
     policy, params = policy_and_params(ec, state)
-    beta = ec.final_beta(state)
+    beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
     bl = ec.bilevel
     run = jax.jit(jax.vmap(lambda k, p, b: bl.episode_return(k, policy, p, b), in_axes=(0, None, None)))
     keys = np.asarray(episode_keys(seed, episodes))
@@ -55,16 +57,19 @@ def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, 
     return np.concatenate(out)
 
 
-def trace(ec: EvoControl, state: EvoState, seed: int) -> dict:
+def trace(ec: EvoControl, state: EvoState, seed: int, final_alpha: str | None = None) -> dict:
     """One recorded evaluation episode (the first of the evaluation seed), for trajectory plots."""
     policy, params = policy_and_params(ec, state)
     key = episode_keys(seed, 1)[0]
-    tr = jax.jit(lambda k: ec.bilevel.episode_trace(k, policy, params, ec.final_beta(state)))(key)
+    beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
+    tr = jax.jit(lambda k: ec.bilevel.episode_trace(k, policy, params, beta))(key)
     return jax.tree_util.tree_map(np.asarray, tr)
 
 
-def summary(ec: EvoControl, returns: np.ndarray) -> dict:
+def summary(ec: EvoControl, returns: np.ndarray, final_alpha: str | None = None) -> dict:
     cfg = ec.cfg
+    final_alpha = final_alpha or cfg.eval.final_alpha
+    zero = final_alpha == "zero" and ec.schedule.evocontrol
     return {
         "env": cfg.env,
         "method": cfg.method,
@@ -75,7 +80,8 @@ def summary(ec: EvoControl, returns: np.ndarray) -> dict:
         "mean_return": float(np.mean(returns)),
         "ci95": ci95(returns),
         "std_return": float(np.std(returns, ddof=1)) if returns.size > 1 else 0.0,
-        "alpha": ec.schedule.final_alpha,
+        "alpha": 0.0 if zero else ec.schedule.final_alpha,
+        "final_alpha": final_alpha,
         "returns": [float(r) for r in returns],
     }
 

@@ -11,7 +11,7 @@ One run is K sections (evoctl.learn.schedule). Section k:
      generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to the next section's.
 
 The final controller is the one Algorithm 2 line 21 builds in the last section: beta_NN with that section's alpha
-(1/K under linear annealing, 0 under none), `final_beta`.
+(1/K under linear annealing, 0 under none), `final_beta`; or, as the algorithm's last line anneals it, alpha = 0.
 
 Nothing here compiles, caches or reads the device: evoctl.runtime compiles these functions into units, and the
 training loop (evoctl.training) decides which runs next from the state's counters. Every transition is a pure
@@ -173,6 +173,10 @@ class EvoControl:
         )
 
     # --- the trained controller -------------------------------------------------------------------------------
-    def final_beta(self, state: EvoState) -> BetaParams:
-        """The low-level controller `state` acts with: beta_NN blended with the PD law by the state's alpha."""
+    def final_beta(self, state: EvoState, final_alpha: str = "section") -> BetaParams:
+        """The low-level controller `state` acts with: beta_NN blended with the PD law by the state's alpha
+        (`section`: the last section's, which beta_NN was evolved at) or, for EvoControl, by 0 (`zero`: Algorithm 2's
+        final alpha <- 1 - K/K, beta_NN alone)."""
+        if final_alpha == "zero" and self.schedule.evocontrol:
+            return BetaParams(state.beta_flat, jnp.zeros_like(state.alpha))
         return BetaParams(state.beta_flat, state.alpha)
