@@ -15,7 +15,7 @@ import pytest
 from evoctl.config import load_config
 from evoctl.eval import report as rep
 from evoctl.eval.cache import RunEval
-from evoctl.eval.evaluate import ci95, normalized_score
+from evoctl.eval.stats import ci95, normalized_score
 from evoctl.eval.plots import learning_curve, mean_curve
 from evoctl.eval.tables import Group, build_tables, group_key, group_row, normalize_returns, table_markdown
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from evoctl.config import from_dict
 from evoctl.eval import evaluate
+from evoctl.eval.stats import ci95
 from evoctl.io.checkpoint import CheckpointManager, read_metadata
 from evoctl.learn.schedule import read_progress
 from evoctl.rundir import open_run
@@ -162,7 +163,7 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, eval_seed: int | No
             "eval_seed": seed,
             "progress": read_progress(ec.schedule, state)[0],
             "mean_return": float(np.mean(returns)),
-            "ci95": evaluate.ci95(returns),
+            "ci95": ci95(returns),
             "returns": [float(r) for r in returns],
         }
         cache["evaluations"][key] = hit

@@ -1,5 +1,5 @@
 """The evaluation protocol of appendix H: N episodes of `episode_steps` low-level steps with distinct seeds,
-undiscounted return, mean and 95 % confidence interval; and the normalised score of section 5.
+undiscounted return, mean and 95 % confidence interval (`evoctl.eval.stats`).
 
 The episode keys come from `eval.seed` alone (not the training seed), so every run of a comparison is scored on
 the same episodes. rho acts with its mode (the `random` baseline samples uniformly); beta is the final controller.
@@ -7,24 +7,13 @@ the same episodes. rho acts with its mode (the `random` baseline samples uniform
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evoctl.eval.stats import ci95
 from evoctl.learn import ppo
 from evoctl.learn.evocontrol import EvoControl, EvoState
-
-Z95 = 1.959963984540054
-
-
-def ci95(values) -> float:
-    """Half-width of the normal-approximation 95 % CI of the mean (appendix H quotes 95 % CIs)."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.size < 2:
-        return 0.0
-    return float(Z95 * v.std(ddof=1) / math.sqrt(v.size))
 
 
 def policy_and_params(ec: EvoControl, state: EvoState):
@@ -79,10 +68,3 @@ def summary(ec: EvoControl, returns: np.ndarray) -> dict:
         "returns": [float(r) for r in returns],
     }
 
-
-def normalized_score(mean_return: float, random_return: float, best_baseline_return: float) -> float:
-    """Section 5: 0 = the random policy, 100 = the best non-EvoControl baseline of the environment."""
-    span = best_baseline_return - random_return
-    if span == 0:
-        return 0.0
-    return 100.0 * (mean_return - random_return) / span

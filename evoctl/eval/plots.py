@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 
 from evoctl.config import ENV_LABELS
 from evoctl.eval.cache import RunEval
-from evoctl.eval.evaluate import normalized_score
+from evoctl.eval.stats import normalized_score
 from evoctl.eval.tables import Group, fmt, kp_slug, kp_text, table_title
 from evoctl.io.metrics import MetricsError, read_metrics
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from evoctl.eval.cache import RunEval, atomic_write_text, evaluate_run
-from evoctl.eval.evaluate import ci95
+from evoctl.eval.stats import ci95
 from evoctl.eval.plots import table_plots
 from evoctl.eval.tables import build_tables, group_row, group_runs, table_markdown
 from evoctl.rundir import RunDirError

@@ -23,7 +23,7 @@ import numpy as np
 from evoctl.config import ENV_LABELS, METHOD_LABELS, METHODS, VARIANT_LABELS, VARIANTS, ControlConfig
 from evoctl.control.methods import METHOD_LAWS
 from evoctl.eval.cache import RunEval
-from evoctl.eval.evaluate import ci95, normalized_score
+from evoctl.eval.stats import ci95, normalized_score
 
 # Baseline rows in the order of Tables 3-5, EvoControl's variants after them. The tables list Random right after
 # the PD laws, before the direct-torque methods, unlike config.METHODS.
