@@ -9,6 +9,7 @@ PPO-only section (`random`: no update at all) and alpha = 1 (no network).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -54,9 +55,9 @@ class Schedule:
             return jnp.zeros((), jnp.float32)
         return (1.0 - jnp.asarray(k, jnp.float32) / self.sections).astype(jnp.float32)
 
-    @property
+    @functools.cached_property
     def alphas(self) -> tuple[float, ...]:
-        """alpha of every section, on the host."""
+        """alpha of every section, on the host (computed once: the loop's progress reads it every unit)."""
         return tuple(float(a) for a in np.broadcast_to(np.asarray(self.alpha(np.arange(self.sections))),
                                                        (self.sections,)))
 
@@ -82,8 +83,9 @@ class Schedule:
             return self.units_total
         return section * self.units_per_section + (self.updates_per_section if phase == ES_PHASE else 0) + step
 
-    def env_steps(self, section: int, phase: int, step: int) -> int:
-        """Low-level environment steps simulated up to (section, phase, step); skipped generations simulate none."""
+    def env_steps_split(self, section: int, phase: int, step: int) -> tuple[int, int]:
+        """Low-level environment steps simulated up to (section, phase, step) by PPO updates and by ES generations;
+        skipped generations simulate none."""
         if phase == DONE:
             section, phase, step = self.sections, PPO_PHASE, 0
         ppo_units = section * self.updates_per_section
@@ -93,7 +95,16 @@ class Schedule:
         else:
             ppo_units += self.updates_per_section
             es_units += step if self.evolves(section) else 0
-        return ppo_units * self.steps_per_update + es_units * self.steps_per_generation
+        return ppo_units * self.steps_per_update, es_units * self.steps_per_generation
+
+    def env_steps(self, section: int, phase: int, step: int) -> int:
+        """Low-level environment steps simulated up to (section, phase, step)."""
+        return sum(self.env_steps_split(section, phase, step))
+
+    @property
+    def env_steps_total(self) -> int:
+        """Low-level environment steps of the whole run."""
+        return self.env_steps(self.sections, DONE, 0)
 
     def progress(self, section: int, phase: int, step: int, alpha: float) -> dict:
         """Plain-Python progress, for checkpoints' metadata, logs and the progress bar."""
