@@ -1,12 +1,16 @@
 """Run configuration: pydantic models whose defaults are the paper's values (appendices E-G, F.1).
 
-YAML in, one resolved `Config` out. Smaller budgets are configs, never code paths. Every error is turned into
-one line naming the field (`ConfigError`), which the CLI prints and exits with status 2.
+YAML in, one resolved `Config` out. Smaller budgets are configs, never code paths. Every problem of a config is turned
+into one line naming its field, all of them at once (`ConfigError`), which the CLI prints and exits with status 2;
+an unknown key gets the nearest known one as a suggestion.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
+import types
+import typing
 from pathlib import Path
 from typing import Any, Literal
 
@@ -75,7 +79,7 @@ VARIANT_LABELS = {
 
 
 class ConfigError(ValueError):
-    """A bad configuration, described in one line that names the field."""
+    """A bad configuration: one line per problem, each naming its field (all of a config's problems at once)."""
 
 
 class _Strict(BaseModel):
@@ -88,7 +92,7 @@ class ControlConfig(_Strict):
     G: int = Field(16, gt=0, description="low-level steps per high-level step (31.25 Hz at 500 Hz)")
     episode_steps: int = Field(1000, gt=0, description="low-level steps per episode")
     kp: float | list[float] = Field(1.0, description="proportional gain (per joint or one for all)")
-    kd: float | list[float] | None = Field(None, description="derivative gain; None derives it from damping_ratio")
+    kd: float | list[float] | None = Field(None, description="derivative gain; null derives it from damping_ratio")
     damping_ratio: float = Field(1.0, gt=0, description="zeta for the Kd rule (1 = critically damped)")
     max_velocity: float = Field(3.14159265, gt=0, description="rad/s of a velocity target at |a| = 1")
 
@@ -108,17 +112,17 @@ class EnvOptions(_Strict):
 
 class PPOConfig(_Strict):
     total_steps: int = Field(1_000_000, gt=0, description="high-level (rho) steps over the whole run")
-    num_envs: int = Field(1024, gt=0)
+    num_envs: int = Field(1024, gt=0, description="parallel training environments of a PPO rollout")
     num_steps: int = Field(10, gt=0, description="high-level steps per rollout")
-    lr: float = Field(3e-4, gt=0)
-    update_epochs: int = Field(4, gt=0)
-    num_minibatches: int = Field(8, gt=0)
-    gamma: float = Field(0.99, ge=0, le=1)
-    gae_lambda: float = Field(0.95, ge=0, le=1)
-    clip_eps: float = Field(0.2, ge=0)
-    ent_coef: float = Field(0.0, ge=0)
-    vf_coef: float = Field(0.5, ge=0)
-    max_grad_norm: float = Field(0.5, gt=0)
+    lr: float = Field(3e-4, gt=0, description="Adam's learning rate")
+    update_epochs: int = Field(4, gt=0, description="passes over each rollout per update")
+    num_minibatches: int = Field(8, gt=0, description="minibatches per epoch (num_envs * num_steps must divide by it)")
+    gamma: float = Field(0.99, ge=0, le=1, description="discount factor per high-level step")
+    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE's lambda")
+    clip_eps: float = Field(0.2, ge=0, description="PPO's ratio clipping (and the value clipping)")
+    ent_coef: float = Field(0.0, ge=0, description="entropy bonus weight")
+    vf_coef: float = Field(0.5, ge=0, description="value loss weight")
+    max_grad_norm: float = Field(0.5, gt=0, description="gradients clipped to this global norm")
     normalize_reward: bool = Field(True, description="PureJaxRL's NORMALIZE_ENV scales rewards by a running return std")
     hidden: int = Field(256, gt=0, description="width of the 2-layer tanh trunk")
 
@@ -132,14 +136,16 @@ class PPOConfig(_Strict):
 class ESConfig(_Strict):
     sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
     generations: int = Field(8, gt=0, description="PGPE generations per section")
-    pop_size: int = Field(512, gt=0)
+    pop_size: int = Field(512, gt=0, description="PGPE population (antithetic pairs: even)")
     rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
-    center_lr: float = Field(0.05, gt=0)
-    std_lr: float = Field(0.1, ge=0)
-    init_std: float = Field(0.1, gt=0)
-    std_max_change: float = Field(0.2, ge=0)
-    anneal: Literal["linear", "none"] = "linear"
-    pick: Literal["best", "center"] = "best"
+    center_lr: float = Field(0.05, gt=0, description="Adam's learning rate for the search centre")
+    std_lr: float = Field(0.1, ge=0, description="learning rate of the search std")
+    init_std: float = Field(0.1, gt=0, description="the search std at the start")
+    std_max_change: float = Field(0.2, ge=0, description="largest relative change of the std per generation")
+    anneal: Literal["linear", "none"] = Field(
+        "linear", description="alpha schedule: linear (alpha_k = 1 - k/K) or none (alpha = 0, the J.4 ablation)")
+    pick: Literal["best", "center"] = Field(
+        "best", description="beta_NN at a section's end: the section's best member, or the PGPE centre")
     hidden: int = Field(256, gt=0, description="width of beta_NN's 3 tanh layers")
     chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible); one call per generation on a GPU, smaller on CPU")
 
@@ -162,11 +168,13 @@ def workers_setting(value, field: str = "service.workers"):
 
 
 class ServiceConfig(_Strict):
-    workers: int | Literal["auto"] = "auto"
-    address: str | None = None
-    worker_timeout_s: float = Field(600.0, gt=0)
-    no_worker_timeout_s: float = Field(300.0, gt=0)
-    dashboard_host: str = "127.0.0.1"
+    workers: int | Literal["auto"] = Field(
+        "auto", description="ES workers: a number, or auto (one per GPU, else per CPU, following the cluster)")
+    address: str | None = Field(None, description="Ray cluster to join (else RAY_ADDRESS, else a local Ray)")
+    worker_timeout_s: float = Field(600.0, gt=0, description="seconds an ES worker may take on its slice before the "
+                                    "slice is rerun elsewhere (the PPO learner: before the run stops)")
+    no_worker_timeout_s: float = Field(300.0, gt=0, description="the run fails after this long without any ES worker")
+    dashboard_host: str = Field("127.0.0.1", description="where a local Ray's dashboard listens (it can run jobs)")
 
     @field_validator("workers", mode="before")
     @classmethod
@@ -178,8 +186,10 @@ class ServiceConfig(_Strict):
 
 
 class CheckpointConfig(_Strict):
-    every: Literal["generation", "section"] = "generation"
-    keep: int = Field(3, gt=0)
+    every: Literal["generation", "section"] = Field(
+        "generation",
+        description="checkpoint after every ES generation, or only at phase and section ends (and ppo_every)")
+    keep: int = Field(3, gt=0, description="newest checkpoints kept (the best-scoring one is kept as well)")
     ppo_every: int = Field(4, gt=0, description="PPO updates between checkpoints inside a PPO phase")
 
 
@@ -189,18 +199,21 @@ class EvalConfig(_Strict):
 
 
 class Config(_Strict):
-    env: Literal[ENVS] = "reacher1d"  # type: ignore[valid-type]
-    method: Literal[METHODS] = "evocontrol"  # type: ignore[valid-type]
-    variant: Literal[VARIANTS] = "full_state"  # type: ignore[valid-type]
-    seed: int = 0
+    env: Literal[ENVS] = Field(  # type: ignore[valid-type]
+        "reacher1d", description="the environment (evoctl envs lists them)")
+    method: Literal[METHODS] = Field(  # type: ignore[valid-type]
+        "evocontrol", description="evocontrol, or a baseline: a fixed PD law, direct torque or random actions")
+    variant: Literal[VARIANTS] = Field(  # type: ignore[valid-type]
+        "full_state", description="evocontrol's beta_NN inputs and outputs (Table 2)")
+    seed: int = Field(0, description="training seed")
     seeds: list[int] | None = Field(None, description="train these seeds together in one run (replaces seed)")
-    env_options: EnvOptions = EnvOptions()
-    control: ControlConfig = ControlConfig()
-    ppo: PPOConfig = PPOConfig()
-    es: ESConfig = ESConfig()
-    service: ServiceConfig = ServiceConfig()
-    checkpoint: CheckpointConfig = CheckpointConfig()
-    eval: EvalConfig = EvalConfig()
+    env_options: EnvOptions = Field(EnvOptions(), description="options of one environment")
+    control: ControlConfig = Field(ControlConfig(), description="the bi-level controller: rates and PD gains")
+    ppo: PPOConfig = Field(PPOConfig(), description="PPO, the high-level policy rho")
+    es: ESConfig = Field(ESConfig(), description="EvoControl's sections and PGPE, the low-level network beta_NN")
+    service: ServiceConfig = Field(ServiceConfig(), description="where the work runs (Ray); never changes results")
+    checkpoint: CheckpointConfig = Field(CheckpointConfig(), description="checkpoint cadence; never changes results")
+    eval: EvalConfig = Field(EvalConfig(), description="evoctl eval's defaults")
 
     @field_validator("seeds")
     @classmethod
@@ -220,15 +233,155 @@ class Config(_Strict):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)
 
 
-def _first_error(err: ValidationError) -> str:
-    e = err.errors()[0]
-    field = ".".join(str(p) for p in e["loc"] if not str(p).startswith("function-after")) or "config"
-    msg = e["msg"].removeprefix("Value error, ")  # pydantic's prefix for a validator's own message
-    if e["type"] == "extra_forbidden":
-        msg = "unknown key"
-    elif e["type"] == "literal_error":
-        msg = f"unknown value {e.get('input')!r}; expected {msg.removeprefix('Input should be ')}"
-    return f"{field}: {msg}"
+# Keys that cannot change what a run computes: where its work runs and how often it is checkpointed. A run may
+# continue (`evoctl train` on its run directory, `evoctl resume --set`) with other values of these, and only these.
+RESULT_FREE = ("service", "checkpoint")
+
+
+def result_free(key: str) -> bool:
+    """Whether the dotted config key `key` cannot change a run's results (it lies under RESULT_FREE)."""
+    return key.split(".", 1)[0] in RESULT_FREE
+
+
+def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def result_differences(a: Config, b: Config) -> list[str]:
+    """The dotted keys, outside RESULT_FREE, whose values differ between `a` and `b`."""
+    fa, fb = _flat(a.model_dump(mode="json")), _flat(b.model_dump(mode="json"))
+    return [k for k in fa if not result_free(k) and fa[k] != fb.get(k)]
+
+
+# --- describing the config --------------------------------------------------------------------------------------
+def _type_text(annotation) -> str:
+    """A field's type as a user reads it: `int`, `float or list of float`, `one of 'linear', 'none'`."""
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args) if len(args) > 1 else repr(args[0])
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_text(a) for a in args)
+    if origin is list:
+        return f"list of {_type_text(args[0])}"
+    if annotation is type(None):
+        return "null"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+_BOUNDS = (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+
+
+def _bounds_text(metadata) -> str:
+    out = []
+    for m in metadata:
+        for attr, sign in _BOUNDS:
+            if getattr(m, attr, None) is not None:
+                out.append(f"{sign} {getattr(m, attr)}")
+    return ", ".join(out)
+
+
+def _yaml_value(v) -> str:
+    """A value as YAML writes it in flow style (a scalar, or a list in brackets)."""
+    return yaml.safe_dump([v], default_flow_style=True, width=10_000).strip()[1:-1]
+
+
+def describe(cfg: Config) -> str:
+    """`cfg` as commented YAML: above each key its description, type and default. The text loads back as `cfg`."""
+    lines: list[str] = []
+
+    def walk(model: type[BaseModel], values: dict, indent: str) -> None:
+        for name, f in model.model_fields.items():
+            sub = _model_of(f.annotation)
+            if sub is not None:
+                lines.append(f"{indent}# {f.description}" if f.description else f"{indent}#")
+                lines.append(f"{indent}{name}:")
+                walk(sub, values[name], indent + "  ")
+                continue
+            kind = _type_text(f.annotation)
+            bounds = _bounds_text(f.metadata)
+            about = [f.description] if f.description else []
+            about.append(f"{kind}{' ' + bounds if bounds else ''}; default {_yaml_value(f.get_default())}")
+            lines.append(f"{indent}# {'. '.join(about)}")
+            lines.append(f"{indent}{name}: {_yaml_value(values[name])}")
+
+    walk(Config, cfg.model_dump(mode="json"), "")
+    return "\n".join(lines) + "\n"
+
+
+# --- errors -----------------------------------------------------------------------------------------------------
+def _model_of(annotation) -> type[BaseModel] | None:
+    return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+
+
+def _field_path(loc: tuple) -> list[str]:
+    """The config keys a pydantic error location names (union members and list indices after a key dropped)."""
+    model, path = Config, []
+    for part in loc:
+        if model is None or not isinstance(part, str) or part not in model.model_fields:
+            break
+        path.append(part)
+        model = _model_of(model.model_fields[part].annotation)
+    return path
+
+
+def config_keys(model: type[BaseModel] = Config, prefix: str = "") -> list[str]:
+    """Every dotted key of the config, sections included, in the models' order."""
+    out = []
+    for name, f in model.model_fields.items():
+        out.append(prefix + name)
+        sub = _model_of(f.annotation)
+        if sub is not None:
+            out += config_keys(sub, f"{prefix}{name}.")
+    return out
+
+
+def suggest_key(key: str) -> str | None:
+    """The nearest known key to the unknown dotted `key`: a sibling with a close name, else keys elsewhere whose
+    last part is close (`num_envs` -> `ppo.num_envs`)."""
+    parts = key.split(".")
+    model = Config
+    for p in parts[:-1]:
+        model = _model_of(model.model_fields[p].annotation) if model is not None and p in model.model_fields else None
+    name = parts[-1]
+    if model is not None:
+        near = difflib.get_close_matches(name, list(model.model_fields), n=1, cutoff=0.6)
+        if near:
+            return ".".join([*parts[:-1], near[0]])
+    by_last: dict[str, list[str]] = {}
+    for k in config_keys():
+        by_last.setdefault(k.rsplit(".", 1)[-1], []).append(k)
+    near = difflib.get_close_matches(name, list(by_last), n=1, cutoff=0.75)
+    return " or ".join(by_last[near[0]]) if near else None
+
+
+def _problems(err: ValidationError) -> list[str]:
+    """Every problem of a validation, one line each, one per key (a union's members' complaints are one)."""
+    lines, seen = [], set()
+    for e in err.errors():
+        path = _field_path(e["loc"])
+        if e["type"] == "extra_forbidden":
+            path = [str(p) for p in e["loc"]]
+        field = ".".join(path) or "config"
+        if field in seen:
+            continue
+        seen.add(field)
+        rest = [p for p in e["loc"][len(path):] if isinstance(p, int)]  # list indices: which element is wrong
+        msg = e["msg"].removeprefix("Value error, ")  # pydantic's prefix for a validator's own message
+        if e["type"] == "extra_forbidden":
+            near = suggest_key(field)
+            msg = "unknown key" + (f" (did you mean {near}?)" if near else "")
+        elif e["type"] == "literal_error":
+            msg = f"unknown value {e.get('input')!r}; expected {msg.removeprefix('Input should be ')}"
+        elif rest:
+            msg = f"element {rest[0]}: {msg}"
+        lines.append(f"{field}: {msg}")
+    return lines
 
 
 def _parse_value(text: str) -> Any:
@@ -239,32 +392,69 @@ def _parse_value(text: str) -> Any:
         return text
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
+def _apply(data: dict, overrides: list[str]) -> list[str]:
+    """Apply `--set` overrides to `data` in place; returns the problems of those that cannot be applied."""
+    problems = []
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set {item}: expected KEY=VALUE")
+            problems.append(f"--set {item}: expected KEY=VALUE")
+            continue
         key, value = item.split("=", 1)
-        parts = key.strip().split(".")
+        key = key.strip()
+        parts = key.split(".")
         node = data
         for p in parts[:-1]:
             child = node.setdefault(p, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"{key}: {p} is not a section")
+                problems.append(f"{key}: {p} is not a section")
+                break
             node = child
-        node[parts[-1]] = _parse_value(value)
+        else:
+            node[parts[-1]] = _parse_value(value)
+    return problems
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    problems = _apply(data, overrides)
+    if problems:
+        raise ConfigError("\n".join(problems))
     return data
 
 
-def from_dict(data: dict) -> Config:
+def _validate(data: dict, problems: list[str] | None = None) -> Config:
+    """`data` as a Config; every problem (`problems`, found before, first) raised at once."""
+    problems = list(problems or [])
     try:
-        return Config.model_validate(data)
+        cfg = Config.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_first_error(err)) from None
+        problems += _problems(err)
+    if problems:
+        raise ConfigError("\n".join(problems))
+    return cfg
+
+
+def from_dict(data: dict) -> Config:
+    return _validate(data)
 
 
 def with_overrides(cfg: Config, overrides: list[str]) -> Config:
     """`cfg` with `--set`-style overrides applied, validated as a whole."""
-    return from_dict(apply_overrides(cfg.model_dump(mode="json"), overrides)) if overrides else cfg
+    if not overrides:
+        return cfg
+    data = cfg.model_dump(mode="json")
+    return _validate(data, _apply(data, overrides))
+
+
+def with_settings(cfg: Config, overrides: list[str]) -> Config:
+    """`cfg` with `--set` overrides of keys that cannot change results (RESULT_FREE), for a run that continues
+    (`evoctl resume --set`); any other key is refused, one line each."""
+    new = with_overrides(cfg, overrides)  # unknown keys and bad values first, all at once
+    refused = [k for k in (item.split("=", 1)[0].strip() for item in overrides) if not result_free(k)]
+    if refused:
+        allowed = " and ".join(f"{k}.*" for k in RESULT_FREE)
+        raise ConfigError("\n".join(f"{k}: cannot change when a run continues: it changes the results (only "
+                                     f"{allowed} can; train a new run for another {k})" for k in refused))
+    return new
 
 
 def load_config(path: str | Path | None, overrides: list[str] | None = None, seed: int | None = None) -> Config:
@@ -282,7 +472,7 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None, see
         if not isinstance(loaded, dict):
             raise ConfigError(f"{p}: expected a mapping of keys at the top level")
         data = loaded
-    data = apply_overrides(data, overrides or [])
+    problems = _apply(data, overrides or [])
     if seed is not None:
         data["seed"] = seed
-    return from_dict(data)
+    return _validate(data, problems)
