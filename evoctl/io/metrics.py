@@ -6,7 +6,8 @@
 memory and `MetricsLogger.flush` atomically rewrites the whole file, so
 the file on disk is always a complete snapshot (crash-safe, no appends to
 repair).  Scalars are mirrored to TensorBoard (`RUN_DIR/tb`) as
-`kind/name`.
+`kind/name`; a logger opened with truncation (a resumed run) purges the
+dropped steps from TensorBoard too, so each step shows once.
 """
 
 from __future__ import annotations
@@ -102,8 +103,11 @@ class MetricsLogger:
     TensorBoard.  On construction existing rows are loaded so a resumed run
     appends; `truncate_after={kind: step}` drops existing rows of that kind
     with `step > truncate_after[kind]` (rows of other kinds are kept).
-    The truncation hits the parquet file at the next `flush`; TensorBoard
-    event files are append-only and are not rewritten.
+    The truncation hits the parquet file at the next `flush`.  TensorBoard's
+    event files are append-only: the new event file starts with tensorboardX's
+    `purge_step` (the smallest dropped step), which makes TensorBoard discard
+    every earlier event at or after it, and the kept rows at or after it are
+    written again, so TensorBoard shows what the parquet file holds.
     """
 
     def __init__(
@@ -132,7 +136,15 @@ class MetricsLogger:
         if tensorboard:
             from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.run_dir / TB_DIR))
+            purge = min(int(s) for s in truncate_after.values()) + 1 if truncate_after else None
+            # Event files are named by the second they were opened in, and an existing name is overwritten: the
+            # suffix keeps two sessions of the same second apart, in order.
+            self._tb = SummaryWriter(str(self.run_dir / TB_DIR), purge_step=purge,
+                                     filename_suffix=f".{time.time_ns()}")
+            if purge is not None:
+                for kind, step, name, value, wt in zip(*(self._cols[c] for c in COLUMNS)):
+                    if step >= purge:  # kept, but purged from TensorBoard: shown again
+                        self._tb.add_scalar(f"{kind}/{name}", value, step, walltime=wt)
 
     @staticmethod
     def _truncate(table: pa.Table, truncate_after: Mapping[str, int]) -> pa.Table:
