@@ -1,8 +1,11 @@
-"""The process environment JAX runs in: the persistent compilation cache, and a Ray actor's environment."""
+"""The process environment JAX runs in: the persistent compilation cache, a Ray actor's environment, and which
+backend and devices JAX computes on."""
 
 from __future__ import annotations
 
+import functools
 import os
+from collections import Counter
 
 import jax
 
@@ -48,3 +51,23 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
     return env
+
+
+@functools.cache
+def runtime_info() -> dict:
+    """The JAX this process computes on: {"backend": "gpu", "devices": ["cuda:0 NVIDIA H100 80GB HBM3", ...],
+    "jax": "0.10.2"} (printed when a run starts, recorded in its checkpoints)."""
+    devices = [f"{d.platform}:{d.id} {d.device_kind}" for d in jax.devices()]
+    return {"backend": jax.default_backend(), "devices": devices, "jax": jax.__version__}
+
+
+def runtime_line(info: dict | None = None) -> str:
+    """`runtime_info` in one line: `jax 0.10.2 on gpu: 2 devices (2 x NVIDIA H100 80GB HBM3)`."""
+    info = runtime_info() if info is None else info
+    kinds = Counter(d.split(" ", 1)[-1] for d in info["devices"])
+    n = len(info["devices"])
+    line = f"jax {info['jax']} on {info['backend']}: {n} device{'s' if n != 1 else ''} (" + \
+        ", ".join(f"{count} x {kind}" for kind, count in kinds.items()) + ")"
+    if info["backend"] == "cpu":
+        line += "; for a GPU install the gpu extra (pip install \".[gpu]\")"
+    return line

@@ -24,6 +24,7 @@ from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import ES_PHASE, PHASE_NAMES
 from evoctl.learn.seeds import seed_state, stack
+from evoctl.runtime.environment import runtime_info
 from evoctl.training.run import Run, logged_values, scalars
 
 
@@ -101,7 +102,8 @@ class RunGroup(Run):
         last = None
         for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints)):
             one = seed_state(host, i)
-            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress}
+            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress,
+                    "runtime": runtime_info()}
             score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
             last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
         return last

@@ -21,6 +21,7 @@ from evoctl.io.checkpoint import CheckpointManager
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, read_progress
+from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
 from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import advance
@@ -102,7 +103,8 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
+        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress,
+                "runtime": runtime_info()}
         score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
         return self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
 
