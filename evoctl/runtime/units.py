@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evoctl.config import RESULT_FREE
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.learn.seeds import SeedBatch
 from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
@@ -135,8 +136,10 @@ _KEEP = 32  # configs whose units a process keeps (the least recently used go fi
 
 
 def units_for(cfg) -> Units:
-    """The process's compiled units of `cfg` (one per distinct config; built on first use)."""
-    key = cfg.to_json()
+    """The process's compiled units of `cfg` (one per distinct config; built on first use). Configs that differ only
+    in keys that cannot change results (`config.RESULT_FREE`: where the work runs, how often it is checkpointed)
+    share them: a run continued with other workers or checkpoint settings compiles nothing again."""
+    key = cfg.model_copy(update={k: type(getattr(cfg, k))() for k in RESULT_FREE}).to_json()
     with _UNITS_LOCK:
         units = _UNITS.get(key)
         if units is None:
