@@ -75,10 +75,15 @@ class RunGroup(Run):
         return cls(d, cfg)
 
     @classmethod
-    def open(cls, run_dir: str | Path) -> tuple["RunGroup", EvoState | None, list[str]]:
-        """The group at the newest unit every seed has a valid checkpoint of; (group, state or None, warnings)."""
+    def open(cls, run_dir: str | Path, settings: Config | None = None) -> tuple["RunGroup", EvoState | None, list[str]]:
+        """The group at the newest unit every seed has a valid checkpoint of; (group, state or None, warnings).
+        `settings`: as `Run.open`'s."""
         d = Path(run_dir)
-        group = cls(d, rundir.read_config(d))
+        cfg = rundir.continue_with(d, rundir.read_config(d), settings)
+        if settings is not None:
+            for s in cfg.seeds:
+                rundir.continue_with(seed_dir(d, s), rundir.read_config(seed_dir(d, s)), cfg.seed_config(s))
+        group = cls(d, cfg)
         template = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                           group.units.state_shapes())  # one seed's state
         files = [{m.counter_of(p): p for p in m.list()} for m in group.seed_checkpoints]
@@ -123,6 +128,7 @@ class RunGroup(Run):
         return {k: float(np.mean([v[k] for v in per_seed])) for k in shared}
 
 
-def open_training_run(run_dir: str | Path) -> tuple[Run, EvoState | None, list[str]]:
-    """A run or a group of seeds, at its newest valid checkpoint: (run, state or None, warnings)."""
-    return (RunGroup if is_group(run_dir) else Run).open(run_dir)
+def open_training_run(run_dir: str | Path, settings: Config | None = None) -> tuple[Run, EvoState | None, list[str]]:
+    """A run or a group of seeds, at its newest valid checkpoint: (run, state or None, warnings). `settings`: the
+    config to continue with (`Run.open`)."""
+    return (RunGroup if is_group(run_dir) else Run).open(run_dir, settings)

@@ -67,10 +67,12 @@ class Run:
         return cls(rundir.create(run_dir, cfg), cfg)
 
     @classmethod
-    def open(cls, run_dir: str | Path) -> tuple["Run", EvoState | None, list[str]]:
-        """Open an existing run at its newest valid checkpoint. Returns (run, state or None, warnings)."""
+    def open(cls, run_dir: str | Path, settings: Config | None = None) -> tuple["Run", EvoState | None, list[str]]:
+        """Open an existing run at its newest valid checkpoint. Returns (run, state or None, warnings).
+        `settings`: the config to continue with, the run's own but in keys that cannot change results
+        (`rundir.continue_with`)."""
         opened = rundir.open_run(run_dir)
-        run = cls(opened.dir, opened.cfg)
+        run = cls(opened.dir, rundir.continue_with(opened.dir, opened.cfg, settings))
         run.wall_before = opened.wall_before
         return run, opened.state, opened.warnings
 
