@@ -1,8 +1,9 @@
-"""evoctl train | resume | eval | report | envs.
+"""evoctl train | resume | eval | report | envs | config.
 
-Bad input (unknown keys or values, wrong types, missing files, a non-empty run directory) ends with one line on
-stderr naming the field and exit status 2, never a traceback. A cluster that cannot be reached or loses every
-worker ends the same way with status 1; no run directory is created before the cluster answers.
+Bad input (unknown keys or values, wrong types, missing files, a run directory holding something else) ends with
+one line on stderr per problem, naming the field, and exit status 2, never a traceback. A cluster that cannot be
+reached or loses every worker ends the same way with status 1; no run directory is created before the cluster
+answers.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
+EVERY_S = 30.0  # seconds between two status lines where stderr is not a terminal (evoctl.training.progress)
 
 
 class UsageError(Exception):
@@ -32,15 +34,24 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="evoctl", description="EvoControl training service (PPO + PGPE on MJX and Ray)")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("train", help="train a policy from a YAML config")
+    t = sub.add_parser("train", help="train a policy from a YAML config (or continue RUN_DIR's run of it)")
     t.add_argument("config", help="YAML config file (see configs/)")
-    t.add_argument("--run-dir", default=None, help="where checkpoints and metrics go (default runs/<env>-<method>-<seed>)")
+    t.add_argument("--run-dir", default=None,
+                   help="where checkpoints and metrics go (default runs/<env>-<method>-<seed>); a run of the same "
+                        "config there is continued from its newest valid checkpoint")
     _config_args(t)
     _service_args(t)
 
     r = sub.add_parser("resume", help="continue a run from its newest valid checkpoint")
     r.add_argument("run_dir")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a key that cannot change results (service.*, checkpoint.*), e.g. "
+                        "--set checkpoint.keep=5")
     _service_args(r)
+
+    c = sub.add_parser("config", help="print the resolved config: every key with its description, type and default")
+    c.add_argument("config", nargs="?", default=None, help="YAML config file (default: the paper's values)")
+    _config_args(c)
 
     e = sub.add_parser("eval", help="evaluate a run's policy (appendix H protocol)")
     e.add_argument("run_dir")
@@ -61,6 +72,9 @@ def _service_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", default=None, help="ES workers: a number or 'auto' (overrides service.workers)")
     p.add_argument("--address", default=None, help="join this Ray cluster (else RAY_ADDRESS, else a local Ray)")
     p.add_argument("--in-process", action="store_true", help="run without Ray (one process)")
+    p.add_argument("--status-every", type=float, default=None, metavar="SECONDS",
+                   help="where stderr is not a terminal, a status line every SECONDS (default EVOCTL_STATUS_EVERY, "
+                        f"else {EVERY_S:g})")
 
 
 # --- commands ---------------------------------------------------------------------------------------------------
@@ -82,11 +96,26 @@ def cmd_envs(args) -> int:
     return 0
 
 
-def _progress_bar(total: int):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+def cmd_config(args) -> int:
+    from evoctl.config import describe
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("eta"), TimeRemainingColumn(), transient=False)
+    print(describe(_load(args)), end="")
+    return 0
+
+
+def status_every(flag: float | None, environ=os.environ) -> float:
+    """Seconds between two status lines: --status-every, else EVOCTL_STATUS_EVERY, else EVERY_S."""
+    if flag is not None:
+        value, name = flag, "--status-every"
+    else:
+        text, name = environ.get("EVOCTL_STATUS_EVERY"), "EVOCTL_STATUS_EVERY"
+        try:
+            value = EVERY_S if text is None else float(text)
+        except ValueError:
+            raise UsageError(f"{name}: expected a number of seconds, got {text!r}") from None
+    if not value > 0:
+        raise UsageError(f"{name}: expected a positive number of seconds, got {value:g}")
+    return value
 
 
 def executor_for(cfg, args):
@@ -106,51 +135,55 @@ def executor_for(cfg, args):
 
 def _train_loop(cfg, args, open_run) -> int:
     """Start the executor (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
-    be reached leaves no run directory behind."""
+    be reached leaves no run directory behind. The progress goes to stderr: a bar on a terminal, else status lines."""
+    from evoctl.learn.schedule import PPO_PHASE
+    from evoctl.runtime.environment import runtime_line
+    from evoctl.training.progress import reporter
+
+    print(runtime_line(), flush=True)
     executor = executor_for(cfg, args)
     try:
         run, state = open_run()
         schedule = run.ec.schedule
-        total = schedule.units_total
-        with _progress_bar(total) as bar:
-            start = run.progress(state)["units_done"] if state is not None else 0
-            task = bar.add_task("starting", total=total, completed=start)
-            last = {}  # the newest figures, kept while units that don't report them run
-
-            def progress(info):
-                m = info["metrics"]
-                if m.get("episodes", 0) > 0:
-                    last["ret"] = m["returned_episode_return"]
-                if "fitness_mean" in m:
-                    last["fit"] = m["fitness_mean"]
-                text = f"section {info['section'] + 1}/{schedule.sections} {info['phase']} a={info['alpha']:.3f}"
-                text += "".join(f" {k}={v:.2f}" for k, v in last.items())
-                bar.update(task, completed=info["units_done"], description=text)
-
+        start = run.progress(state) if state is not None else schedule.progress(0, PPO_PHASE, 0, schedule.alphas[0])
+        with reporter(schedule, start, sys.stderr, args.status_every) as progress:
             run.train(state, executor, progress=progress)
     finally:
         executor.close()
-    where = run.dir if run.cfg.seeds is None else run.dir / f"s{run.cfg.seeds[0]}"
-    print(f"done: {run.dir}  (evaluate with: evoctl eval {where})")
+    print(f"done: {run.dir}  (evaluate with: evoctl eval {_evaluated(run)})")
     return 0
 
 
-def cmd_train(args) -> int:
+def _evaluated(run) -> Path:
+    """What `evoctl eval` takes for the run: its directory, or a group's first seed's."""
+    return run.dir if run.cfg.seeds is None else run.dir / f"s{run.cfg.seeds[0]}"
+
+
+def _load(args):
+    """The config of `train` and `config`: the file, its overrides and the seed flags."""
     from evoctl.config import load_config
-    from evoctl.rundir import check_new
-    from evoctl.training import Run, RunGroup
 
     if args.seeds is not None and args.seed is not None:
         raise UsageError("--seeds: give either --seed or --seeds, not both")
     overrides = args.overrides + ([f"seeds={args.seeds}"] if args.seeds is not None else [])
-    cfg = load_config(args.config, overrides, args.seed)
+    return load_config(args.config, overrides, args.seed)
+
+
+def cmd_train(args) -> int:
+    from evoctl.rundir import is_continued_by
+    from evoctl.training import Run, RunGroup
+
+    args.status_every = status_every(args.status_every)
+    cfg = _load(args)
     seeds = f"-s{cfg.seed}" if cfg.seeds is None else "-s" + "-".join(str(s) for s in cfg.seeds)
     run_dir = args.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}" +
                                           (f"-{cfg.variant}" if cfg.method == "evocontrol" else "") + seeds)
-    check_new(run_dir)  # before any cluster is started
+    continuing = is_continued_by(run_dir, cfg)  # or refused: before any cluster is started
     from evoctl.runtime.units import units_for
 
     units_for(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
+    if continuing:  # the same command run again (a job's retry, a restarted pod): the same run, continued
+        return _continue(run_dir, args, cfg, "continuing")
 
     def create():
         run = (Run if cfg.seeds is None else RunGroup).create(run_dir, cfg)
@@ -160,27 +193,45 @@ def cmd_train(args) -> int:
     return _train_loop(cfg, args, create)
 
 
-def _open_run(run_dir, group: bool = False):
+def _open_run(run_dir, group: bool = False, settings=None):
     """Open a run (with `group`, or a group of seeds) at its newest valid checkpoint, saying which bad files were
-    passed over."""
+    passed over. `settings`: the config to continue with (`Run.open`)."""
     from evoctl.training import Run, open_training_run
 
-    run, state, warnings = (open_training_run if group else Run.open)(run_dir)
+    run, state, warnings = open_training_run(run_dir, settings) if group else Run.open(run_dir)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return run, state
 
 
-def cmd_resume(args) -> int:
-    run, state = _open_run(args.run_dir, group=True)
+def _continue(run_dir, args, settings, verb: str) -> int:
+    """Train the run (or group) in `run_dir` to its end from its newest valid checkpoint, with `settings` if given."""
+    run, state = _open_run(run_dir, group=True, settings=settings)
     if state is None:
         if run.checkpoints.list():
-            raise UsageError(f"{run.dir}: no valid checkpoint to resume from (nothing was deleted)")
+            raise UsageError(f"{run.dir}: no valid checkpoint to continue from (nothing was deleted)")
         print(f"{run.dir}: no checkpoint yet; starting from the beginning", file=sys.stderr)
     else:
         info = run.progress(state)
-        print(f"resuming {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
+        if info["phase"] == "done":
+            print(f"{run.dir}: trained to the end already  (evaluate with: evoctl eval {_evaluated(run)})")
+            return 0
+        print(f"{verb} {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
     return _train_loop(run.cfg, args, lambda: (run, state))
+
+
+def cmd_resume(args) -> int:
+    args.status_every = status_every(args.status_every)
+    settings = None
+    if args.overrides:
+        from evoctl.config import with_settings
+        from evoctl.rundir import read_config
+
+        d = Path(args.run_dir)
+        if not d.is_dir():
+            raise UsageError(f"{d}: no such run directory")
+        settings = with_settings(read_config(d), args.overrides)
+    return _continue(args.run_dir, args, settings, "resuming")
 
 
 def cmd_eval(args) -> int:
@@ -213,7 +264,13 @@ def cmd_report(args) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "report": cmd_report, "envs": cmd_envs}
+COMMANDS = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "report": cmd_report, "envs": cmd_envs,
+            "config": cmd_config}
+
+
+def _error(err: Exception) -> None:
+    for line in str(err).splitlines() or [""]:
+        print(f"evoctl: error: {line}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,10 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, RunDirError, UsageError, CheckpointError) as err:
-        print(f"evoctl: error: {err}", file=sys.stderr)
+        _error(err)
         return EXIT_USAGE
     except ServiceError as err:
-        print(f"evoctl: error: {err}", file=sys.stderr)
+        _error(err)
         return 1
     except KeyboardInterrupt:
         print("evoctl: interrupted; the newest checkpoint is intact (evoctl resume continues)", file=sys.stderr)

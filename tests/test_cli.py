@@ -12,6 +12,7 @@ import pytest
 
 from evoctl.cli import main
 from evoctl.config import load_config
+from evoctl.io.metrics import read_metrics
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.runtime.units import Units, units_for
 from evoctl.training import Run, run_to_end
@@ -122,9 +123,34 @@ def trained_run(tmp_path_factory):
     return run_dir
 
 
-def test_train_refuses_a_non_empty_run_dir(trained_run, capsys):
-    assert main(["train", TINY, "--run-dir", str(trained_run), "--in-process"]) == 2
-    assert "not empty" in capsys.readouterr().err
+def files_of(d) -> dict:
+    return {p: p.stat().st_mtime_ns for p in sorted(d.rglob("*"))}
+
+
+def test_train_again_finds_its_run_finished_and_refuses_another_config(trained_run, tmp_path, capsys):
+    before = files_of(trained_run)
+    assert main(["train", TINY, "--run-dir", str(trained_run), "--in-process"]) == 0  # a job's retry after the end
+    assert "trained to the end already" in capsys.readouterr().out
+    assert main(["train", TINY, "--run-dir", str(trained_run), "--in-process", "--set", "ppo.lr=0.001"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "another config (ppo.lr: 0.0003 there, 0.001 here)" in err, err
+    assert main(["train", TINY, "--run-dir", str(trained_run), "--seeds", "0", "1", "--in-process"]) == 2
+    assert "seeds: null there, [0, 1] here" in capsys.readouterr().err
+    assert files_of(trained_run) == before, "a refused or finished run is left as it was"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("not a run")
+    assert main(["train", TINY, "--run-dir", str(tmp_path / "other"), "--in-process"]) == 2
+    assert "not empty and holds no evoctl run" in capsys.readouterr().err
+
+
+def test_resume_refuses_to_set_keys_that_change_results(trained_run, capsys):
+    before = files_of(trained_run)
+    assert main(["resume", str(trained_run), "--set", "ppo.lr=0.001", "--set", "checkpoint.keep=5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [err] and err.startswith("evoctl: error: ppo.lr: cannot change when a run continues")
+    assert main(["resume", str(trained_run), "--set", "checkpoint.kep=5"]) == 2
+    assert "checkpoint.kep: unknown key (did you mean checkpoint.keep?)" in capsys.readouterr().err
+    assert files_of(trained_run) == before
 
 
 def test_training_returns_only_after_its_background_compiles(trained_run, tmp_path):
@@ -291,6 +317,66 @@ def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted,
     assert_same_bits(reference, final)
     _, state, _ = Run.open(tmp_path / "run")
     assert_same_bits(reference, state)
+
+
+def test_train_again_on_a_half_finished_run_dir_continues_it_bitwise(tmp_path, uninterrupted, capsys):
+    """A job run again (a RayJob's retry, a restarted pod) runs the same `evoctl train` command: it continues the run
+    from its newest checkpoint, and ends with the uninterrupted run's bits; TensorBoard shows each step once."""
+    from tb_events import tb_scalars
+
+    from evoctl.io.checkpoint import read_metadata
+
+    reference, cfg = uninterrupted
+    run = Run.create(tmp_path / "run", cfg)
+    train_until_killed(run, 7)
+    assert main(["train", TINY, "--run-dir", str(tmp_path / "run"), "--in-process"]) == 0
+    out = capsys.readouterr().out
+    assert "continuing " in out and f"jax {jax.__version__} on {jax.default_backend()}" in out
+    resumed, state, _ = Run.open(tmp_path / "run")
+    assert_same_bits(reference, state)
+    runtime = read_metadata(resumed.checkpoints.list()[-1])["runtime"]
+    assert runtime == {"backend": jax.default_backend(), "devices": [f"{d.platform}:{d.id} {d.device_kind}"
+                                                                     for d in jax.devices()], "jax": jax.__version__}
+    shown = tb_scalars(tmp_path / "run" / "tb")
+    assert shown and all(len(v) == 1 for v in shown.values())
+    logged = {(f"{r['kind']}/{r['name']}", r["step"]): r["value"] for r in read_metrics(tmp_path / "run")}
+    assert {k: v[0] for k, v in shown.items()} == pytest.approx(logged)  # float32 in TensorBoard
+
+
+def test_resume_with_other_settings_is_the_same_run(tmp_path, uninterrupted, capsys):
+    """`resume --set` of keys that cannot change results (checkpoint cadence, workers): the same bits, and the run
+    directory's config says which settings it continued with."""
+    reference, cfg = uninterrupted
+    run = Run.create(tmp_path / "run", cfg)
+    train_until_killed(run, 3)
+    assert main(["resume", str(tmp_path / "run"), "--in-process", "--set", "checkpoint.keep=5",
+                 "--set", "service.workers=2", "--set", "checkpoint.every=section"]) == 0
+    assert "resuming " in capsys.readouterr().out
+    resumed, state, _ = Run.open(tmp_path / "run")
+    assert_same_bits(reference, state)
+    assert resumed.cfg.checkpoint.keep == 5 and resumed.cfg.service.workers == 2
+    assert load_config(tmp_path / "run" / "config.yaml") == resumed.cfg
+
+
+def test_piped_train_prints_status_lines_while_it_runs(tmp_path):
+    """stderr a pipe (nohup, `| tee`, `ray job logs`, kubectl logs): plain status lines come while the run trains."""
+    import os
+
+    proc = subprocess.Popen([sys.executable, "-m", "evoctl", "train", TINY, "--run-dir", str(tmp_path / "run"),
+                             "--in-process"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "EVOCTL_STATUS_EVERY": "0.2"})
+    try:
+        first = proc.stderr.readline()
+        running = proc.poll() is None  # the line came while the run went on
+        rest = proc.stderr.read().splitlines()
+        assert proc.wait(timeout=600) == 0
+    finally:
+        proc.kill()
+    assert running and first.startswith("section 1/4 ppo 0/2 alpha 1.000 | env steps 0/41.98k (0%)"), first
+    assert "\x1b" not in first + "".join(rest), "no terminal control codes in a log"
+    assert any(line.startswith("section 3/4 ppo 0/2") for line in rest)  # the end of section 2
+    assert rest[-1].startswith("section 4/4 done") and "env steps 41.98k/41.98k (100%)" in rest[-1]
+    assert "eta 0:00:00" in rest[-1]
 
 
 def test_corrupt_newest_checkpoint_falls_back(tmp_path, uninterrupted, capsys):

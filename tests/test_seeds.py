@@ -98,6 +98,33 @@ def test_a_group_killed_and_resumed_is_the_uninterrupted_group(cfg, uninterrupte
     assert_same_bits(reference, resumed.train(state))
 
 
+def test_train_again_continues_a_group_bitwise(cfg, uninterrupted, tmp_path, capsys):
+    """`evoctl train --seeds ...` run again on its half-finished group continues it (here with other checkpoint
+    settings, which every seed's config then says), to the uninterrupted group's bits; another group is refused."""
+    _, reference = uninterrupted
+    run = RunGroup.create(tmp_path / "run", cfg)
+    count = {"n": 0}
+
+    def progress(info):
+        count["n"] += 1
+        if count["n"] == 5:
+            raise Kill
+
+    with pytest.raises(Kill):
+        run.train(progress=progress)
+    train = ["train", str(TINY), "--run-dir", str(tmp_path / "run"), "--in-process"]
+    assert main([*train, "--seeds", "0", "1"]) == 2
+    assert "seeds: [0, 1, 2] there, [0, 1] here" in capsys.readouterr().err
+    assert main([*train, "--seeds", *map(str, SEEDS), "--set", "checkpoint.keep=4"]) == 0
+    assert "continuing " in capsys.readouterr().out
+    resumed, state, warnings = RunGroup.open(tmp_path / "run")
+    assert not warnings and resumed.cfg.checkpoint.keep == 4
+    assert_same_bits(reference, state)
+    for seed in SEEDS:
+        assert load_config(tmp_path / "run" / f"s{seed}" / "config.yaml") == cfg.seed_config(seed).model_copy(
+            update={"checkpoint": resumed.cfg.checkpoint})
+
+
 def test_ray_workers_give_a_groups_in_process_bits(tmp_path):
     cfg = load_config(TINY, ["seeds=[3, 4]"])
     reference = run_to_end(units_for(cfg))
