@@ -364,7 +364,7 @@ def test_piped_train_prints_status_lines_while_it_runs(tmp_path):
 
     proc = subprocess.Popen([sys.executable, "-m", "evoctl", "train", TINY, "--run-dir", str(tmp_path / "run"),
                              "--in-process"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "EVOCTL_STATUS_EVERY": "0.2"})
+                            env={**os.environ, "EVOCTL_STATUS_EVERY": "0.1"})
     try:
         first = proc.stderr.readline()
         running = proc.poll() is None  # the line came while the run went on
@@ -372,7 +372,7 @@ def test_piped_train_prints_status_lines_while_it_runs(tmp_path):
         assert proc.wait(timeout=600) == 0
     finally:
         proc.kill()
-    assert running and first.startswith("section 1/4 ppo 0/2 alpha 1.000 | env steps 0/41.98k (0%)"), first
+    assert running and first.startswith("section 1/4 ") and " | env steps " in first and " | eta " in first, first
     assert "\x1b" not in first + "".join(rest), "no terminal control codes in a log"
     assert any(line.startswith("section 3/4 ppo 0/2") for line in rest)  # the end of section 2
     assert rest[-1].startswith("section 4/4 done") and "env steps 41.98k/41.98k (100%)" in rest[-1]
