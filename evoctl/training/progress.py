@@ -16,6 +16,7 @@ from typing import Callable, TextIO
 
 from evoctl.learn.schedule import DONE, PHASE_OF_NAME, Schedule
 
+
 class Estimate:
     """Environment steps done, and the seconds left, from the units' progress reports. A unit's time counts toward
     the rate of its kind (PPO or ES), except the first of each kind (it may have waited for its program to compile);
