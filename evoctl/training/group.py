@@ -24,6 +24,7 @@ from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import ES_PHASE, PHASE_NAMES
 from evoctl.learn.seeds import seed_state, stack
+from evoctl.runtime.environment import runtime_info
 from evoctl.training.run import Run, logged_values, scalars
 
 
@@ -74,10 +75,15 @@ class RunGroup(Run):
         return cls(d, cfg)
 
     @classmethod
-    def open(cls, run_dir: str | Path) -> tuple["RunGroup", EvoState | None, list[str]]:
-        """The group at the newest unit every seed has a valid checkpoint of; (group, state or None, warnings)."""
+    def open(cls, run_dir: str | Path, settings: Config | None = None) -> tuple["RunGroup", EvoState | None, list[str]]:
+        """The group at the newest unit every seed has a valid checkpoint of; (group, state or None, warnings).
+        `settings`: as `Run.open`'s."""
         d = Path(run_dir)
-        group = cls(d, rundir.read_config(d))
+        cfg = rundir.continue_with(d, rundir.read_config(d), settings)
+        if settings is not None:
+            for s in cfg.seeds:
+                rundir.continue_with(seed_dir(d, s), rundir.read_config(seed_dir(d, s)), cfg.seed_config(s))
+        group = cls(d, cfg)
         template = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                           group.units.state_shapes())  # one seed's state
         files = [{m.counter_of(p): p for p in m.list()} for m in group.seed_checkpoints]
@@ -101,7 +107,8 @@ class RunGroup(Run):
         last = None
         for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints)):
             one = seed_state(host, i)
-            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress}
+            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress,
+                    "runtime": runtime_info()}
             score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
             last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
         return last
@@ -121,6 +128,7 @@ class RunGroup(Run):
         return {k: float(np.mean([v[k] for v in per_seed])) for k in shared}
 
 
-def open_training_run(run_dir: str | Path) -> tuple[Run, EvoState | None, list[str]]:
-    """A run or a group of seeds, at its newest valid checkpoint: (run, state or None, warnings)."""
-    return (RunGroup if is_group(run_dir) else Run).open(run_dir)
+def open_training_run(run_dir: str | Path, settings: Config | None = None) -> tuple[Run, EvoState | None, list[str]]:
+    """A run or a group of seeds, at its newest valid checkpoint: (run, state or None, warnings). `settings`: the
+    config to continue with (`Run.open`)."""
+    return (RunGroup if is_group(run_dir) else Run).open(run_dir, settings)

@@ -21,6 +21,7 @@ from evoctl.io.checkpoint import CheckpointManager
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, read_progress
+from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
 from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import advance
@@ -66,10 +67,12 @@ class Run:
         return cls(rundir.create(run_dir, cfg), cfg)
 
     @classmethod
-    def open(cls, run_dir: str | Path) -> tuple["Run", EvoState | None, list[str]]:
-        """Open an existing run at its newest valid checkpoint. Returns (run, state or None, warnings)."""
+    def open(cls, run_dir: str | Path, settings: Config | None = None) -> tuple["Run", EvoState | None, list[str]]:
+        """Open an existing run at its newest valid checkpoint. Returns (run, state or None, warnings).
+        `settings`: the config to continue with, the run's own but in keys that cannot change results
+        (`rundir.continue_with`)."""
         opened = rundir.open_run(run_dir)
-        run = cls(opened.dir, opened.cfg)
+        run = cls(opened.dir, rundir.continue_with(opened.dir, opened.cfg, settings))
         run.wall_before = opened.wall_before
         return run, opened.state, opened.warnings
 
@@ -102,7 +105,8 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
+        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress,
+                "runtime": runtime_info()}
         score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
         return self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
 
