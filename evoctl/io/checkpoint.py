@@ -23,14 +23,22 @@ progress, ...) and `evoctl.groups` (JSON list of group names, so that empty
 groups survive a round trip).
 
 Loading never executes code: the file is parsed by pyarrow and every leaf is
-rebuilt with `np.frombuffer`.  Every failure mode (missing / zero-byte /
-truncated / non-parquet file, foreign schema, wrong version, corrupt leaf,
+rebuilt with `np.frombuffer`.  Every failure mode (missing / empty /
+truncated / not-Parquet file, foreign schema, newer format, bad CRC,
 template mismatch) raises `CheckpointError` with a one-line message that
-names the file.
+names the file; its `reason` is that message without the path.
+
+Writes are atomic (a temp file in the same directory, fsynced, then
+`os.replace`d onto the name), so a file under a checkpoint's name is always
+complete.  A write that fails (a full disk, a read-only volume, an I/O error)
+removes its temp file, leaves any earlier file of that name as it was, and
+raises `WriteError`, an `OSError` whose one-line message names the file and
+the error.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -55,11 +63,13 @@ KEY_GROUPS = b"evoctl.groups"
 MANAGER_KEY = "evoctl.checkpoint"
 
 COLUMNS = ("group", "path", "dtype", "shape", "data", "crc32")
+PARQUET_MAGIC = b"PAR1"
 
 __all__ = [
     "CheckpointError",
     "CheckpointManager",
     "LoadedCheckpoint",
+    "WriteError",
     "atomic_write_table",
     "load_checkpoint",
     "read_metadata",
@@ -69,7 +79,29 @@ __all__ = [
 
 
 class CheckpointError(Exception):
-    """A checkpoint file could not be read/validated (message names the file)."""
+    """A checkpoint file could not be read/validated (message names the file; `reason` is the rest)."""
+
+    def __init__(self, message: str, path: Path | None = None, reason: str | None = None):
+        super().__init__(message)
+        self.path = path
+        self.reason = message if reason is None else reason
+
+
+class WriteError(OSError):
+    """A file (a checkpoint, the metrics) could not be written: one line naming the file and the error. The file
+    under that name, if any, is the complete earlier version."""
+
+    def __init__(self, path: Path, cause: OSError):
+        super().__init__(f"cannot write {path}: {_describe_os_error(cause)}")
+        self.errno = cause.errno  # str() stays the one line above
+        self.path = path
+
+
+def _describe_os_error(err: OSError) -> str:
+    """`No space left on device (ENOSPC)`, or the error's own text where it has no errno."""
+    if err.errno is not None and err.errno in errno.errorcode:
+        return f"{os.strerror(err.errno)} ({errno.errorcode[err.errno]})"
+    return _one_line(err)
 
 
 # ---------------------------------------------------------------------------
@@ -96,12 +128,16 @@ def atomic_write_table(path: str | os.PathLike, table: pa.Table, **write_kwargs:
     Writes to a hidden temp file (`.NAME.XXXX.tmp`) in the same directory,
     flushes + fsyncs it, `os.replace`s it onto `path` and fsyncs the
     directory.  On any exception the temp file is removed and `path` is left
-    untouched (either absent or the previous complete version).
+    untouched (either absent or the previous complete version); an `OSError`
+    (ENOSPC, EROFS, EIO, ...) comes back as `WriteError` naming `path`.
     """
     path = Path(path)
     directory = path.parent
-    directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    except OSError as err:
+        raise WriteError(path, err) from err
     tmp = Path(tmp_name)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -109,13 +145,15 @@ def atomic_write_table(path: str | os.PathLike, table: pa.Table, **write_kwargs:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             tmp.unlink()
         except FileNotFoundError:
             pass
         except OSError:  # pragma: no cover
             log.warning("could not remove temp file %s", tmp)
+        if isinstance(err, OSError) and not isinstance(err, WriteError):
+            raise WriteError(path, err) from err
         raise
     _fsync_dir(directory)
     return path
@@ -286,7 +324,7 @@ def save_checkpoint(path: str | os.PathLike, groups: Mapping[str, Any], metadata
 
 
 def _err(path: Path, msg: str) -> CheckpointError:
-    return CheckpointError(f"{path}: {msg}")
+    return CheckpointError(f"{path}: {msg}", path, msg)
 
 
 def _check_file_meta(path: Path, schema: pa.Schema) -> dict[bytes, bytes]:
@@ -295,7 +333,10 @@ def _check_file_meta(path: Path, schema: pa.Schema) -> dict[bytes, bytes]:
         raise _err(path, "not an evoctl checkpoint (no evoctl.format_version in parquet metadata)")
     version = meta[KEY_FORMAT_VERSION].decode(errors="replace")
     if version != FORMAT_VERSION:
-        raise _err(path, f"unsupported checkpoint format_version {version!r} (expected {FORMAT_VERSION!r})")
+        if version.isdigit() and int(version) > int(FORMAT_VERSION):
+            raise _err(path, f"newer format: format_version {version!r}, written by a newer evoctl "
+                             f"(this one reads {FORMAT_VERSION!r})")
+        raise _err(path, f"unsupported checkpoint format_version {version!r} (this evoctl reads {FORMAT_VERSION!r})")
     missing = [c for c in COLUMNS if c not in schema.names]
     if missing:
         raise _err(path, f"not an evoctl checkpoint (missing columns {missing})")
@@ -309,13 +350,24 @@ def _open_schema(path: Path) -> pa.Schema:
         raise _err(path, "checkpoint file does not exist")
     if path.is_dir():
         raise _err(path, "checkpoint path is a directory")
-    size = path.stat().st_size
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:  # Parquet starts and ends with its magic: which end is missing says why
+            head = f.read(len(PARQUET_MAGIC))
+            f.seek(max(size - len(PARQUET_MAGIC), 0))
+            tail = f.read(len(PARQUET_MAGIC))
+    except OSError as e:
+        raise _err(path, f"cannot read: {_describe_os_error(e)}") from None
     if size == 0:
-        raise _err(path, "zero-byte checkpoint file")
+        raise _err(path, "empty (zero-byte file)")
+    if head != PARQUET_MAGIC:
+        raise _err(path, f"not a Parquet file (it does not start with {PARQUET_MAGIC!r})")
+    if tail != PARQUET_MAGIC or size < 2 * len(PARQUET_MAGIC):
+        raise _err(path, f"truncated: {size} bytes and no Parquet footer (a write cut short?)")
     try:
         return pq.read_schema(path)
     except (pa.ArrowException, OSError, ValueError) as e:
-        raise _err(path, f"not a readable parquet file (truncated or corrupt?): {_one_line(e)}") from None
+        raise _err(path, f"corrupt Parquet footer: {_one_line(e)}") from None
 
 
 def _one_line(e: BaseException) -> str:
@@ -361,7 +413,7 @@ def _read_leaves(path: Path) -> tuple[dict[str, dict[str, _Leaf]], dict]:
         if g is None or p is None or dname is None or shape is None or data is None:
             raise _err(path, f"{where}: null field")
         if crc is not None and zlib.crc32(data) != crc:
-            raise _err(path, f"{where}: crc32 mismatch (corrupt data)")
+            raise _err(path, f"{where}: bad CRC (crc32 mismatch: corrupt data)")
         shape_t = tuple(int(d) for d in shape)
         is_key = dname.startswith("key<")
         try:
@@ -474,6 +526,11 @@ def load_checkpoint(
 # ---------------------------------------------------------------------------
 
 _CKPT_RE = re.compile(r"^ckpt-(\d{8,})(?:-r(\d+))?\.parquet$")
+
+
+def skipped_warnings(errors: Iterable[CheckpointError]) -> list[str]:
+    """One warning line per checkpoint passed over."""
+    return [" ".join(f"skipping unusable checkpoint {e.path}: {e.reason}".split()) for e in errors]
 
 
 class LoadedCheckpoint(NamedTuple):
@@ -600,6 +657,8 @@ class CheckpointManager:
                     deleted.append(p)
                 except FileNotFoundError:
                     pass
+                except OSError as e:  # an old file kept is no harm: the new checkpoint is written
+                    log.warning("could not remove old checkpoint %s: %s", p, _describe_os_error(e))
         if deleted:
             _fsync_dir(self.dir)
         return deleted
@@ -613,15 +672,22 @@ class CheckpointManager:
         Returns `(LoadedCheckpoint | None, warnings)`.  Nothing is deleted or
         renamed.
         """
-        warnings: list[str] = []
+        loaded, errors = self.scan(templates)
+        warnings = skipped_warnings(errors)
+        for msg in warnings:
+            log.warning(msg)
+        return loaded, warnings
+
+    def scan(
+        self, templates: Mapping[str, Any] | None = None
+    ) -> tuple[LoadedCheckpoint | None, list[CheckpointError]]:
+        """Newest checkpoint that loads, and the error of each newer one that does not (newest first)."""
+        errors: list[CheckpointError] = []
         for p in reversed(self.list()):
             try:
                 groups, metadata = load_checkpoint(p, templates)
             except CheckpointError as e:
-                msg = f"skipping unusable checkpoint {p}: {e}"
-                msg = " ".join(msg.split())
-                log.warning(msg)
-                warnings.append(msg)
+                errors.append(e)
                 continue
-            return LoadedCheckpoint(p, self.counter_of(p), groups, metadata), warnings
-        return None, warnings
+            return LoadedCheckpoint(p, self.counter_of(p), groups, metadata), errors
+        return None, errors
