@@ -5,10 +5,18 @@ RUN_DIR/
   config.yaml                 the fully resolved config (also inside every checkpoint's metadata)
   checkpoints/ckpt-*.parquet  the whole training state (evoctl.io.checkpoint), newest `checkpoint.keep` + best
   metrics.parquet, tb/        per PPO update and per generation (evoctl.io.metrics)
+  evoctl.lock                 while a process trains it: who (`RunLock`)
 """
 
 from __future__ import annotations
 
+import datetime
+import errno
+import fcntl
+import json
+import os
+import socket
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,23 +24,182 @@ import jax
 import yaml
 
 from evoctl.config import Config, from_dict
-from evoctl.io.checkpoint import CheckpointManager, read_metadata
+from evoctl.io.checkpoint import CheckpointError, CheckpointManager, read_metadata, skipped_warnings
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.runtime.units import units_for
 
 FORMAT = "evoctl-run/1"
 
 
+LOCK_FILE = "evoctl.lock"
+
+
 class RunDirError(ValueError):
     """A run directory that cannot be used as asked (one line, shown to the user)."""
 
 
+class RunDirLocked(RunDirError):
+    """Another process trains in this run directory."""
+
+
+def _lock_only(p: Path) -> bool:
+    """The lock file, or a folder holding nothing else (a group's seed directory, locked before it is made)."""
+    return p.name == LOCK_FILE or (p.is_dir() and all(q.name == LOCK_FILE for q in p.iterdir()))
+
+
 def check_new(run_dir: str | Path) -> Path:
-    """The run directory a new run may use (absent or empty), else RunDirError; creates nothing."""
+    """The run directory a new run may use (absent, or empty but for the locks of the process creating it), else
+    RunDirError; creates nothing."""
     d = Path(run_dir)
-    if d.exists() and any(d.iterdir()):
+    if d.exists() and not all(_lock_only(p) for p in d.iterdir()):
         raise RunDirError(f"{d}: run directory is not empty; use `evoctl resume {d}` or choose another --run-dir")
     return d
+
+
+# --- the lock -----------------------------------------------------------------------------------------------------
+def _proc_start(pid: int) -> str | None:
+    """When process `pid` started (clock ticks since boot, /proc/PID/stat field 22) with this boot's id: a pid
+    reused by a later process does not match. None where /proc does not tell."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return None
+    return f"{boot}:{stat.rsplit(')', 1)[1].split()[19]}"
+
+
+def _alive(pid: int, start: str | None) -> bool:
+    """Whether `pid` is a running process on this host, and (where recorded) the same one."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # someone else's process: alive
+    now = _proc_start(pid)
+    return start is None or now is None or now == start
+
+
+def _describe(holder: dict | None) -> str:
+    if not holder:
+        return "another process (its lock file is unreadable)"
+    return (f"{holder.get('command', 'evoctl')} (pid {holder.get('pid')} on {holder.get('host')}, "
+            f"since {holder.get('started')})")
+
+
+class RunLock:
+    """RUN_DIR/evoctl.lock, held while one process trains the run: its host, pid and start time in the file, and an
+    exclusive `flock` on it. A second process is refused with the holder named. The lock goes with the process
+    (`release`, or the kernel's end of the flock); a file left by one that was killed (SIGKILL, a lost host) is
+    taken over when its pid is dead on this host. A file naming another host is not: only its host can tell whether
+    it lives, so the message says which file to remove once it is known to be gone."""
+
+    def __init__(self, path: Path, fd: int):
+        self.path, self._fd = path, fd
+
+    @classmethod
+    def acquire(cls, run_dir: str | Path, command: str = "evoctl") -> "RunLock":
+        d = Path(run_dir)
+        if not d.is_dir():
+            raise RunDirError(f"{d}: no such run directory")
+        path = d / LOCK_FILE
+        for _ in range(10):  # a holder that releases while we look: look again
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as err:
+                raise RunDirError(f"{path}: cannot create the run's lock: {os.strerror(err.errno)}") from None
+            try:
+                lock = cls._take(d, path, fd, command)
+            except BaseException:
+                os.close(fd)
+                raise
+            if lock is not None:
+                return lock
+            os.close(fd)
+        raise RunDirLocked(f"{d}: its lock {path} keeps changing hands; is another evoctl starting there?")
+
+    @classmethod
+    def _take(cls, d: Path, path: Path, fd: int, command: str) -> "RunLock | None":
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunDirLocked(f"{d}: in use by {_describe(_read(fd))}; wait for it to end, or stop it "
+                               f"(SIGTERM checkpoints and exits)") from None
+        except OSError as err:
+            if err.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+                raise
+            # no flock on this filesystem: the file's pid alone tells
+        try:
+            if os.stat(path).st_ino != os.fstat(fd).st_ino:
+                return None  # released (unlinked) between our open and our flock
+        except FileNotFoundError:
+            return None
+        holder = _read(fd)
+        if holder is not None and not cls._stale(holder):
+            if holder.get("host") != socket.gethostname():
+                raise RunDirLocked(f"{d}: in use by {_describe(holder)}; if that process is gone, remove {path}")
+            raise RunDirLocked(f"{d}: in use by {_describe(holder)}; wait for it to end, or stop it "
+                               f"(SIGTERM checkpoints and exits)")
+        me = {"host": socket.gethostname(), "pid": os.getpid(), "command": command,
+              "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "proc_start": _proc_start(os.getpid())}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(me) + "\n").encode(), 0)
+        os.fsync(fd)
+        return cls(path, fd)
+
+    @staticmethod
+    def _stale(holder: dict) -> bool:
+        """A holder that is gone: its pid dead on this host, or the pid now someone else's."""
+        if holder.get("host") != socket.gethostname() or not isinstance(holder.get("pid"), int):
+            return False
+        return holder["pid"] != os.getpid() and not _alive(holder["pid"], holder.get("proc_start"))
+
+    def release(self) -> None:
+        """Remove the lock file (if it is still this lock's) and let go. Idempotent."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if os.stat(self.path).st_ino == os.fstat(fd).st_ino:
+                os.unlink(self.path)
+        except OSError:
+            pass  # gone already, or a read-only volume: a dead pid's lock is taken over
+        finally:
+            os.close(fd)
+
+    def __enter__(self) -> "RunLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _read(fd: int) -> dict | None:
+    for attempt in range(2):  # a holder writing its name right now: once more, a moment later
+        try:
+            holder = json.loads(os.pread(fd, 4096, 0).decode())
+            return holder if isinstance(holder, dict) else None
+        except (OSError, ValueError):
+            if attempt == 0:
+                time.sleep(0.05)
+    return None
+
+
+class RunLocks:
+    """The locks of several run directories (a group of seeds: its own and each seed's), taken in order and
+    released together."""
+
+    def __init__(self, command: str = "evoctl"):
+        self.command = command
+        self.held: list[RunLock] = []
+
+    def add(self, run_dir: str | Path) -> None:
+        self.held.append(RunLock.acquire(run_dir, self.command))
+
+    def release(self) -> None:
+        while self.held:
+            self.held.pop().release()
 
 
 def create(run_dir: str | Path, cfg: Config) -> Path:
@@ -43,14 +210,32 @@ def create(run_dir: str | Path, cfg: Config) -> Path:
     return d
 
 
+def unreadable(run_dir: Path, errors: list[CheckpointError]) -> str:
+    """One line: a run directory none of whose checkpoints reads, each file named with its reason."""
+    def name(path: Path | None) -> str:
+        try:
+            return str(Path(path).relative_to(run_dir))
+        except (TypeError, ValueError):
+            return str(path)
+
+    reasons = "; ".join(f"{name(e.path)}: {e.reason}" for e in errors)
+    count = f"{len(errors)} checkpoint" + ("s" if len(errors) != 1 else "")
+    return f"{run_dir}: no readable checkpoint (of {count}; nothing was deleted): {reasons}"
+
+
 def read_config(run_dir: Path) -> Config:
     """The config of the newest checkpoint that has a readable one, else config.yaml."""
+    errors = []
     for path in reversed(CheckpointManager(run_dir, keep=1).list()):
         try:
             return from_dict(read_metadata(path)["config"])
-        except Exception:  # noqa: BLE001 - a bad file is reported when the state is loaded
+        except CheckpointError as err:
+            errors.append(err)
+        except Exception:  # noqa: BLE001 - a bad config is reported when the state is loaded
             continue
     if not (run_dir / "config.yaml").is_file():
+        if errors:
+            raise RunDirError(unreadable(run_dir, errors))
         raise RunDirError(f"{run_dir}: not an evoctl run directory (no config.yaml, no checkpoint)")
     return from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()))
 
@@ -64,6 +249,7 @@ class OpenedRun:
     warnings: list[str]  # checkpoints passed over, and why
     wall_before: float  # training wall time up to `state`
     checkpoint: Path | None  # the file `state` came from
+    rejected: tuple[CheckpointError, ...] = ()  # the errors behind `warnings`, newest first
 
 
 def open_run(run_dir: str | Path) -> OpenedRun:
@@ -77,9 +263,11 @@ def open_run(run_dir: str | Path) -> OpenedRun:
         raise RunDirError(f"{d}: a group of {len(cfg.seeds)} seeds; each is a run of its own: {seeds}")
     units = units_for(cfg)
     ec = units.ec
-    loaded, warnings = CheckpointManager(d, keep=1).latest_valid({"state": units.state_shapes()})
+    manager = CheckpointManager(d, keep=1)
+    loaded, rejected = manager.scan({"state": units.state_shapes()})
+    warnings, rejected = skipped_warnings(rejected), tuple(rejected)
     if loaded is None:
-        return OpenedRun(d, cfg, ec, None, warnings, 0.0, None)
+        return OpenedRun(d, cfg, ec, None, warnings, 0.0, None, rejected)
     state = jax.tree_util.tree_map(jax.numpy.asarray, loaded.groups["state"])
     wall = float(loaded.metadata.get("progress", {}).get("wall_time", 0.0))
-    return OpenedRun(d, cfg, ec, state, warnings, wall, loaded.path)
+    return OpenedRun(d, cfg, ec, state, warnings, wall, loaded.path, rejected)
