@@ -152,6 +152,13 @@ class Transition:
     returned_episode_return: jax.Array  # raw return of the episode that ended at this step (if done)
 
 
+def all_finite(tree) -> jax.Array:
+    """Whether every float in `tree` is finite (a bool scalar)."""
+    floats = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    leaves = [jnp.all(jnp.isfinite(x)) for x in floats]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
 def random_params(action_size: int) -> jax.Array:
     """`random_policy`'s params: only their shape (action_size,) is used."""
     return jnp.zeros((action_size,), jnp.float32)
@@ -298,7 +305,8 @@ class PPO:
             params, opt_state = carry
             (loss, aux), grads = grad_fn(params, *mb)
             updates, opt_state = tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), {"loss": loss, **aux}
+            finite = jnp.isfinite(loss) & all_finite(grads)
+            return (optax.apply_updates(params, updates), opt_state), {"loss": loss, **aux, "finite": finite}
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, self.batch_size)
@@ -316,7 +324,11 @@ class PPO:
         episodes = jnp.sum(ended)
         mean_return = jnp.sum(traj.returned_episode_return * ended) / jnp.maximum(episodes, 1.0)
         update_step = state.update_step + 1
+        # Divergence: every minibatch's loss and gradient, and the parameters and normalisers the update leaves,
+        # finite. Read with the other metrics (no device read of its own); the loop stops on False.
+        finite = jnp.all(losses.pop("finite")) & all_finite((params, state.obs_norm, state.rew_norm.stats))
         metrics = {k: jnp.mean(v) for k, v in losses.items()}
+        metrics["finite"] = finite
         metrics.update(
             returned_episode_return=mean_return,
             episodes=episodes,
