@@ -18,9 +18,32 @@ import jax
 from evoctl.runtime.programs import NotExportable, Program, ProgramCache, export_flat, rebuild
 
 
+_RUNNING: set[Future] = set()  # background work not finished yet (`background_work_running`)
+_RUNNING_LOCK = threading.Lock()
+
+
+def _track(future: Future) -> Future:
+    with _RUNNING_LOCK:
+        _RUNNING.add(future)
+
+    def done(f):
+        with _RUNNING_LOCK:
+            _RUNNING.discard(f)
+
+    future.add_done_callback(done)
+    return future
+
+
+def background_work_running() -> bool:
+    """Whether a compile or a lowering started here is still running. A process must not go through Python's
+    shutdown while one is (XLA's compile in a daemon thread aborts it): it waits for them, or ends with os._exit."""
+    with _RUNNING_LOCK:
+        return bool(_RUNNING)
+
+
 def in_background(fn: Callable) -> Future:
     """Run `fn()` in a daemon thread (a compile still running when the user stops the run must not hold up exit)."""
-    future: Future = Future()
+    future: Future = _track(Future())
 
     def work():
         try:
@@ -43,7 +66,7 @@ class _Serial:
         self._lock = threading.Lock()
 
     def submit(self, fn: Callable) -> Future:
-        future: Future = Future()
+        future: Future = _track(Future())
         self._queue.put((fn, future))
         with self._lock:
             if self._thread is None:

@@ -4,7 +4,8 @@ from evoctl.rundir import RunDirError
 from evoctl.training.executor import Executor, InProcessExecutor
 from evoctl.training.group import RunGroup, open_training_run
 from evoctl.training.machine import advance, run_to_end
-from evoctl.training.run import Run
+from evoctl.training.run import Diverged, Run
+from evoctl.training.stop import Interrupted, StopSignals
 
-__all__ = ["Executor", "InProcessExecutor", "Run", "RunDirError", "RunGroup", "advance", "open_training_run",
-           "run_to_end"]
+__all__ = ["Diverged", "Executor", "InProcessExecutor", "Interrupted", "Run", "RunDirError", "RunGroup", "StopSignals",
+           "advance", "open_training_run", "run_to_end"]

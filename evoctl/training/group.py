@@ -81,12 +81,14 @@ class RunGroup(Run):
         template = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                           group.units.state_shapes())  # one seed's state
         files = [{m.counter_of(p): p for p in m.list()} for m in group.seed_checkpoints]
-        warnings = []
+        warnings, rejected = [], []
         for counter in sorted(set.intersection(*(set(f) for f in files)), reverse=True):
             try:
                 loaded = [load_checkpoint(f[counter], {"state": template}) for f in files]
             except CheckpointError as err:
                 warnings.append(f"skipped unit {counter} of the group: {err}")
+                rejected.append(err)
+                group.rejected = tuple(rejected)
                 continue
             states = [jax.tree_util.tree_map(jax.numpy.asarray, groups["state"]) for groups, _ in loaded]
             meta = read_metadata(files[0][counter])
@@ -104,7 +106,14 @@ class RunGroup(Run):
             meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress}
             score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
             last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
+        self.last_checkpoint = last
         return last
+
+    def _nonfinite(self, finite) -> str | None:
+        bad = [s for s, ok in zip(self.seeds, np.asarray(finite).reshape(-1)) if not ok]
+        if not bad:
+            return None
+        return f" of seed{'s' if len(bad) > 1 else ''} {', '.join(str(s) for s in bad)} of the group"
 
     def _metrics_logger(self, units_done: int) -> _SeedLoggers:
         truncate = {"ppo": units_done, "es": units_done, "section": units_done}

@@ -3,10 +3,19 @@ with its checkpoints, metrics and progress.
 
 Where the heavy units run is the executor's business (evoctl.training.executor: in-process, or the Ray service);
 everything here is the same code either way.
+
+How a run stops early, with its newest checkpoint intact either way:
+- asked to (`should_stop`, e.g. SIGTERM through evoctl.training.stop.StopSignals): at the next unit boundary the
+  last completed unit is checkpointed and `Interrupted` raised;
+- a checkpoint that cannot be written (a full disk, a read-only volume): `WriteError` (evoctl.io.checkpoint), raised
+  at the next save or at the end; the file it would have replaced, and every earlier one, is untouched;
+- a diverging PPO update (a non-finite loss, gradient or parameter, flagged inside the update and read with its
+  metrics): `Diverged`; that unit's state is never checkpointed, so the newest checkpoint is the last finite one.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -24,6 +33,13 @@ from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, re
 from evoctl.runtime.units import units_for
 from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import advance
+from evoctl.training.stop import Interrupted
+
+log = logging.getLogger(__name__)
+
+
+class Diverged(Exception):
+    """A PPO update gave a non-finite loss, gradient or parameter (one line naming the unit)."""
 
 
 def scalars(metrics: dict) -> dict:
@@ -56,6 +72,8 @@ class Run:
         self.wall_before = 0.0  # wall time of earlier sessions of this run (resume)
         self._writer: ThreadPoolExecutor | None = None  # writes the training loop's checkpoints, one at a time
         self._pending: Future | None = None
+        self.last_checkpoint: Path | None = None  # the newest checkpoint this object wrote
+        self.rejected: tuple = ()  # on `open`: the CheckpointErrors of the checkpoints passed over, newest first
 
     def _checkpoint_manager(self) -> CheckpointManager:
         return CheckpointManager(self.dir, keep=self.cfg.checkpoint.keep)
@@ -71,6 +89,7 @@ class Run:
         opened = rundir.open_run(run_dir)
         run = cls(opened.dir, opened.cfg)
         run.wall_before = opened.wall_before
+        run.rejected = opened.rejected
         return run, opened.state, opened.warnings
 
     def progress(self, state: EvoState) -> dict:
@@ -104,7 +123,8 @@ class Run:
         progress["wall_time"] = wall_time
         meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress}
         score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
-        return self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
+        self.last_checkpoint = self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
+        return self.last_checkpoint
 
     def _should_checkpoint(self, info: dict, kind: str) -> bool:
         """`info`: the state's progress, read once per unit."""
@@ -128,44 +148,103 @@ class Run:
             logger.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
         return values
 
+    # --- divergence ---------------------------------------------------------------------------------------------
+    def _nonfinite(self, finite) -> str | None:
+        """Whose PPO state is not finite ("" for the run's own; `finite`: the update's flag), or None."""
+        return None if bool(np.all(finite)) else ""
+
+    def _check_finite(self, host_metrics: dict, at: tuple[int, int, int]) -> None:
+        """Raise `Diverged` when the PPO update that started at `at` = (section, phase, step) flagged a non-finite
+        loss, gradient or parameter (its metric `finite`, read with the others: no extra device read)."""
+        finite = host_metrics.pop("finite", None)
+        whose = None if finite is None else self._nonfinite(finite)
+        if whose is None:
+            return
+        self.wait_for_saves()  # the checkpoints before it: on disk, or their write error raised instead
+        schedule = self.ec.schedule
+        section, _, step = at
+        unit = schedule.units_done(*at) + 1
+        kept = f" ({self.last_checkpoint.name})" if self.last_checkpoint else ""
+        raise Diverged(f"{self.dir}: training diverged: non-finite PPO loss, gradient or parameters{whose} in the "
+                       f"update at section {section + 1}/{schedule.sections} ppo step {step} (unit {unit}/"
+                       f"{schedule.units_total}); it is not checkpointed: the newest checkpoint{kept} is the last "
+                       f"finite state")
+
     # --- the loop -----------------------------------------------------------------------------------------------
     def train(self, state: EvoState | None = None, executor: Executor | None = None,
-              progress: Callable[[dict], None] | None = None) -> EvoState:
+              progress: Callable[[dict], None] | None = None,
+              should_stop: Callable[[], int | None] | None = None) -> EvoState:
         """Run (or continue) to the end, checkpointing and logging as configured; the heavy units run on
-        `executor` (default: in this process). `progress(info)` sees every unit."""
+        `executor` (default: in this process). `progress(info)` sees every unit. `should_stop()` is asked before
+        each unit: a signal number (not None) stops the run there, its state checkpointed, with `Interrupted`.
+
+        Returns only after the background compiles it started have finished (a process must not exit while XLA
+        compiles in a thread), except when `Interrupted`: a process stopping within a grace period ends without
+        waiting for them (evoctl.training.stop.flush_and_exit)."""
         executor = InProcessExecutor(self.units) if executor is None else executor
         # This process's units compile in the background: the ES ones while the PPO phase runs.
         local = executor.local_units
         self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local)
         try:
-            return self._train(state, executor, progress)
-        finally:
+            state = self._train(state, executor, progress, should_stop)
+        except Interrupted:
+            raise
+        except BaseException:
             self.units.wait_for_compiles()
+            raise
+        self.units.wait_for_compiles()
+        return state
 
-    def _train(self, state, executor: Executor, progress) -> EvoState:
+    def _train(self, state, executor: Executor, progress, should_stop) -> EvoState:
         start = time.monotonic()
         wall = lambda: self.wall_before + time.monotonic() - start
+        stop = should_stop if should_stop is not None else (lambda: None)
+        schedule = self.ec.schedule
+        saved = None  # units_done of the newest state handed to the writer
         if state is None:
+            if (signum := stop()) is not None:
+                raise Interrupted(signum, 0, schedule.units_total)
             state = self.units.init()
             self.save_in_background(state, 0.0)
+            saved = 0
         info = self.progress(state)
         metrics = self._metrics_logger(info["units_done"])
         try:
             while info["phase"] != PHASE_NAMES[DONE]:
+                if (signum := stop()) is not None:
+                    if saved != info["units_done"]:
+                        self.save_in_background(state, wall())
+                    self.wait_for_saves()
+                    raise Interrupted(signum, info["units_done"], info["units_total"], self.last_checkpoint)
                 at = (info["section"], PHASE_OF_NAME[info["phase"]], info["step"])
                 state, kind, unit_metrics = advance(self.units, state, executor, at)
                 # One transfer a unit for the counters and the metrics together.
                 info, host_metrics = read_progress(self.ec.schedule, state, unit_metrics)
+                host_metrics = dict(host_metrics)
+                if kind == "ppo":
+                    self._check_finite(host_metrics, at)
                 extra = executor.metrics() if kind == "es" else {}
                 values = self._record(metrics, kind, info, host_metrics, extra, wall())
                 if self._should_checkpoint(info, kind):
                     self.save_in_background(state, wall())
+                    saved = info["units_done"]
                     metrics.flush()
                 if progress is not None:
                     progress({**info, "kind": kind, "metrics": values, "wall_time": wall()})
+        except BaseException:
+            self._close_after_error(metrics)
+            raise
+        try:
+            self.wait_for_saves()
         finally:
-            try:
-                self.wait_for_saves()
-            finally:
-                metrics.close()
+            metrics.close()
         return state
+
+    def _close_after_error(self, metrics) -> None:
+        """The pending checkpoint written and the metrics closed, while an error ends the run: a second error here
+        (the same full disk) is logged, not raised over the first."""
+        for finish in (self.wait_for_saves, metrics.close):
+            try:
+                finish()
+            except Exception as err:  # noqa: BLE001 - the error already raised is the one to report
+                log.warning("while stopping: %s", " ".join(str(err).split()))
