@@ -1,19 +1,29 @@
 """evoctl train | resume | eval | report | envs.
 
-Bad input (unknown keys or values, wrong types, missing files, a non-empty run directory) ends with one line on
-stderr naming the field and exit status 2, never a traceback. A cluster that cannot be reached or loses every
-worker ends the same way with status 1; no run directory is created before the cluster answers.
+Every error is one line on stderr, never a traceback, and an exit status:
+- 2, bad input: unknown keys or values, wrong types, missing files, a non-empty run directory, a run directory
+  another process trains (`evoctl.lock` names it), a run none of whose checkpoints reads (each file named with
+  its reason);
+- 1, the run failed: a cluster that cannot be reached or loses every worker (no run directory is created before
+  the cluster answers), a checkpoint or metrics file that cannot be written (a full disk, a read-only volume, an
+  I/O error), a diverging PPO update; the newest checkpoint on disk is intact and `evoctl resume` continues from
+  it;
+- 143 / 130, stopped by SIGTERM / SIGINT: the unit in flight finishes, the last completed unit is checkpointed,
+  and the line says how to continue (`evoctl resume RUN_DIR`, which ends bitwise where the uninterrupted run
+  would); a second signal exits at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
+EXIT_FAILED = 1
 
 
 class UsageError(Exception):
@@ -104,17 +114,19 @@ def executor_for(cfg, args):
     return RayExecutor.start(cfg, workers=workers, address=getattr(args, "address", None))
 
 
-def _train_loop(cfg, args, open_run) -> int:
+def _train_loop(cfg, args, open_run, stop) -> int:
     """Start the executor (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
-    be reached leaves no run directory behind."""
+    be reached leaves no run directory behind. `stop`: the StopSignals the loop polls."""
     executor = executor_for(cfg, args)
+    stop.install()  # again: Ray's ray.init sets a SIGTERM handler of its own
     try:
         run, state = open_run()
         schedule = run.ec.schedule
         total = schedule.units_total
-        with _progress_bar(total) as bar:
+        tty = sys.stdout.isatty()  # a terminal gets a progress bar; a log (a pod, a job) a line per unit
+        with (_progress_bar(total) if tty else contextlib.nullcontext()) as bar:
             start = run.progress(state)["units_done"] if state is not None else 0
-            task = bar.add_task("starting", total=total, completed=start)
+            task = bar.add_task("starting", total=total, completed=start) if tty else None
             last = {}  # the newest figures, kept while units that don't report them run
 
             def progress(info):
@@ -125,9 +137,12 @@ def _train_loop(cfg, args, open_run) -> int:
                     last["fit"] = m["fitness_mean"]
                 text = f"section {info['section'] + 1}/{schedule.sections} {info['phase']} a={info['alpha']:.3f}"
                 text += "".join(f" {k}={v:.2f}" for k, v in last.items())
-                bar.update(task, completed=info["units_done"], description=text)
+                if tty:
+                    bar.update(task, completed=info["units_done"], description=text)
+                elif info["kind"] != "phase":  # a phase change is no unit of its own
+                    print(f"unit {info['units_done']}/{total}: {text}", flush=True)
 
-            run.train(state, executor, progress=progress)
+            run.train(state, executor, progress=progress, should_stop=stop)
     finally:
         executor.close()
     where = run.dir if run.cfg.seeds is None else run.dir / f"s{run.cfg.seeds[0]}"
@@ -135,10 +150,43 @@ def _train_loop(cfg, args, open_run) -> int:
     return 0
 
 
+def _training(args, body) -> int:
+    """`body(stop, locks, session)` under the stop signals and the run directory's locks, which go with it however
+    it ends: SIGTERM / SIGINT stop the run (`Interrupted` -> 143 / 130, one line), a second one exits at once."""
+    from evoctl.rundir import RunLocks
+    from evoctl.training.stop import Interrupted, StopSignals, exit_status, flush_and_exit, signal_name
+
+    locks = RunLocks(f"evoctl {args.command}")
+    session = {"dir": None}  # the run directory, once known
+
+    def exit_now(signum):
+        where = session["dir"] or "RUN_DIR"
+        print(f"evoctl: second {signal_name(signum)}: exiting at once; the newest checkpoint on disk is intact "
+              f"(continue with: evoctl resume {where})", file=sys.stderr, flush=True)
+        locks.release()
+        flush_and_exit(exit_status(signum))
+
+    with StopSignals(exit_now) as stop:
+        try:
+            return body(stop, locks, session)
+        except Interrupted as err:
+            where = session["dir"] or "RUN_DIR"
+            if err.checkpoint is None and err.units_done == 0:
+                done = "before its first unit"
+            else:
+                done = f"after unit {err.units_done}/{err.units_total}, checkpointed"
+            print(f"evoctl: stopped by {signal_name(err.signum)} {done}; continue with: evoctl resume {where}",
+                  file=sys.stderr, flush=True)
+            return exit_status(err.signum)
+        finally:
+            locks.release()
+
+
 def cmd_train(args) -> int:
     from evoctl.config import load_config
     from evoctl.rundir import check_new
     from evoctl.training import Run, RunGroup
+    from evoctl.training.group import seed_dir
 
     if args.seeds is not None and args.seed is not None:
         raise UsageError("--seeds: give either --seed or --seeds, not both")
@@ -152,35 +200,57 @@ def cmd_train(args) -> int:
 
     units_for(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
 
-    def create():
-        run = (Run if cfg.seeds is None else RunGroup).create(run_dir, cfg)
-        print(f"run directory: {run.dir}")
-        return run, None
+    def body(stop, locks, session):
+        def create():
+            d = Path(run_dir)
+            for lock_dir in [d] + [seed_dir(d, s) for s in cfg.seeds or ()]:
+                lock_dir.mkdir(parents=True, exist_ok=True)
+                locks.add(lock_dir)
+            check_new(d)  # again, now that it is ours: another `train` may have filled it meanwhile
+            run = (Run if cfg.seeds is None else RunGroup).create(d, cfg)
+            session["dir"] = run.dir
+            print(f"run directory: {run.dir}", flush=True)
+            return run, None
 
-    return _train_loop(cfg, args, create)
+        return _train_loop(cfg, args, create, stop)
+
+    return _training(args, body)
 
 
 def _open_run(run_dir, group: bool = False):
     """Open a run (with `group`, or a group of seeds) at its newest valid checkpoint, saying which bad files were
-    passed over."""
+    passed over; a run whose checkpoints none reads is an error naming each file and why."""
+    from evoctl.rundir import unreadable
     from evoctl.training import Run, open_training_run
 
     run, state, warnings = (open_training_run if group else Run.open)(run_dir)
+    if state is None and run.rejected:
+        raise UsageError(unreadable(run.dir, list(run.rejected)))
+    if state is None and run.checkpoints.list():
+        raise UsageError(f"{run.dir}: no unit that every seed of the group has a checkpoint of (nothing was deleted)")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return run, state
 
 
 def cmd_resume(args) -> int:
-    run, state = _open_run(args.run_dir, group=True)
-    if state is None:
-        if run.checkpoints.list():
-            raise UsageError(f"{run.dir}: no valid checkpoint to resume from (nothing was deleted)")
-        print(f"{run.dir}: no checkpoint yet; starting from the beginning", file=sys.stderr)
-    else:
-        info = run.progress(state)
-        print(f"resuming {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
-    return _train_loop(run.cfg, args, lambda: (run, state))
+    from evoctl.training.group import seed_dir
+
+    def body(stop, locks, session):
+        locks.add(args.run_dir)  # before anything is read: the state must be the one this process goes on from
+        run, state = _open_run(args.run_dir, group=True)
+        for s in run.cfg.seeds or ():
+            locks.add(seed_dir(run.dir, s))
+        session["dir"] = run.dir
+        if state is None:
+            print(f"{run.dir}: no checkpoint yet; starting from the beginning", file=sys.stderr)
+        else:
+            info = run.progress(state)
+            print(f"resuming {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}",
+                  flush=True)
+        return _train_loop(run.cfg, args, lambda: (run, state), stop)
+
+    return _training(args, body)
 
 
 def cmd_eval(args) -> int:
@@ -217,27 +287,37 @@ COMMANDS = {"train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "report"
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line (`argv`, default sys.argv[1:]) to an exit status. Called without `argv`, as the process's
+    entry, it may end the process itself (after the status line, with that status) rather than return."""
     args = _parser().parse_args(argv)
     from evoctl.config import ConfigError
-    from evoctl.io.checkpoint import CheckpointError
+    from evoctl.io.checkpoint import CheckpointError, WriteError
     from evoctl.rundir import RunDirError
+    from evoctl.runtime.compile import background_work_running
     from evoctl.service.errors import ServiceError
+    from evoctl.training.run import Diverged
+    from evoctl.training.stop import flush_and_exit
 
     if args.command in ("train", "resume", "eval", "report"):
         from evoctl.runtime.environment import use_compilation_cache
 
         use_compilation_cache()
     try:
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
     except (ConfigError, RunDirError, UsageError, CheckpointError) as err:
         print(f"evoctl: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except ServiceError as err:
+        code = EXIT_USAGE
+    except (ServiceError, WriteError, Diverged) as err:
         print(f"evoctl: error: {err}", file=sys.stderr)
-        return 1
+        code = EXIT_FAILED
     except KeyboardInterrupt:
         print("evoctl: interrupted; the newest checkpoint is intact (evoctl resume continues)", file=sys.stderr)
-        return 130
+        code = 130
+    if argv is None and background_work_running():
+        # The process's own entry (argv from the command line): a compile still running in a daemon thread would
+        # abort Python's shutdown, and a stopped run has no use for it. Nothing else is left to do.
+        flush_and_exit(code)
+    return code
 
 
 if __name__ == "__main__":

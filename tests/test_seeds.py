@@ -98,6 +98,66 @@ def test_a_group_killed_and_resumed_is_the_uninterrupted_group(cfg, uninterrupte
     assert_same_bits(reference, resumed.train(state))
 
 
+def test_a_group_stopped_by_sigterm_resumes_to_the_uninterrupted_group(uninterrupted, tmp_path, monkeypatch,
+                                                                       capsys):
+    """SIGTERM during unit 9 (a PPO update no checkpoint follows): every seed's checkpoint of unit 9 written, exit
+    143; while a seed's directory is locked the group is not resumed; then it resumes to the uninterrupted bits."""
+    import os
+    import signal
+
+    from evoctl.rundir import LOCK_FILE, RunLock
+
+    _, reference = uninterrupted
+    run_dir = tmp_path / "run"
+    real_record = RunGroup._record
+
+    def record(self, logger, kind, info, *args):
+        if info["units_done"] == 9 and kind == "ppo":
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_record(self, logger, kind, info, *args)
+
+    monkeypatch.setattr(RunGroup, "_record", record)
+    seeds = [str(s) for s in SEEDS]
+    assert main(["train", str(TINY), "--seeds", *seeds, "--run-dir", str(run_dir), "--in-process"]) == 143
+    assert capsys.readouterr().err.strip().endswith(f"after unit 9/16, checkpointed; continue with: evoctl resume "
+                                                    f"{run_dir}")
+    monkeypatch.undo()
+    dirs = [run_dir] + [run_dir / f"s{s}" for s in SEEDS]
+    assert not any((d / LOCK_FILE).exists() for d in dirs)
+    assert all(Run.open(d)[0].checkpoints.list()[-1].name == "ckpt-00000009.parquet" for d in dirs[1:])
+    with RunLock.acquire(run_dir / "s1", "evoctl resume"):  # e.g. `evoctl resume RUN_DIR/s1` running
+        assert main(["resume", str(run_dir), "--in-process"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and f"{run_dir / 's1'}: in use by evoctl resume (pid {os.getpid()}" in err, err
+    assert not any((d / LOCK_FILE).exists() for d in dirs), "a refused resume leaves no lock behind"
+    assert main(["resume", str(run_dir), "--in-process"]) == 0
+    _, state, _ = RunGroup.open(run_dir)
+    assert_same_bits(reference, state)
+
+
+def test_a_diverging_seed_stops_the_group_naming_it(cfg, uninterrupted, tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    from evoctl.training import Diverged, InProcessExecutor
+
+    class PoisonSeed1(InProcessExecutor):
+        def ppo_update(self, state):  # seed 1's rho gets a NaN before the group's 3rd update
+            self.n = getattr(self, "n", 0) + 1
+            if self.n == 3:
+                params = jax.tree_util.tree_map(lambda x: x, state.ppo.params)  # a copy: the writer reads the state
+                kernel = params["params"]["Dense_0"]["kernel"]
+                params["params"]["Dense_0"]["kernel"] = kernel.at[1, 0, 0].set(jnp.nan)
+                state = state.replace(ppo=state.ppo.replace(params=params))
+            return super().ppo_update(state)
+
+    run = RunGroup.create(tmp_path / "run", cfg)
+    where = r"parameters of seed 1 of the group in the update at section 2/4 ppo step 0 \(unit 5/16\)"
+    with pytest.raises(Diverged, match=where):
+        run.train(executor=PoisonSeed1(run.units))
+    assert [m.list()[-1].name for m in run.seed_checkpoints] == ["ckpt-00000004.parquet"] * len(SEEDS)
+
+
 def test_ray_workers_give_a_groups_in_process_bits(tmp_path):
     cfg = load_config(TINY, ["seeds=[3, 4]"])
     reference = run_to_end(units_for(cfg))
