@@ -16,6 +16,7 @@ import fcntl
 import json
 import os
 import socket
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +97,7 @@ class RunLock:
 
     def __init__(self, path: Path, fd: int):
         self.path, self._fd = path, fd
+        self._release = threading.Lock()  # a second signal releases from another thread than the main one
 
     @classmethod
     def acquire(cls, run_dir: str | Path, command: str = "evoctl") -> "RunLock":
@@ -157,7 +159,8 @@ class RunLock:
 
     def release(self) -> None:
         """Remove the lock file (if it is still this lock's) and let go. Idempotent."""
-        fd, self._fd = self._fd, None
+        with self._release:
+            fd, self._fd = self._fd, None
         if fd is None:
             return
         try:
@@ -198,8 +201,12 @@ class RunLocks:
         self.held.append(RunLock.acquire(run_dir, self.command))
 
     def release(self) -> None:
-        while self.held:
-            self.held.pop().release()
+        while True:
+            try:
+                lock = self.held.pop()
+            except IndexError:  # all released (perhaps by another thread meanwhile)
+                return
+            lock.release()
 
 
 def create(run_dir: str | Path, cfg: Config) -> Path:

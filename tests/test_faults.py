@@ -173,6 +173,10 @@ def test_a_stale_lock_is_taken_over_and_another_hosts_is_not(finished, capsys):
                                 "started": "2026-01-01T00:00:00+00:00"}))
     assert main(["resume", str(finished), "--in-process"]) == 0  # a finished run: resumed at once
     assert not lock.exists()
+    lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getppid(), "command": "evoctl train",
+                                "started": "2026-01-01T00:00:00+00:00", "proc_start": "another boot:1"}))
+    assert main(["resume", str(finished), "--in-process"]) == 0  # a live pid, but no longer the process that locked
+    assert not lock.exists()
     lock.write_text(json.dumps({"host": "elsewhere", "pid": dead.pid, "command": "evoctl resume",
                                 "started": "2026-01-01T00:00:00+00:00"}))
     capsys.readouterr()
