@@ -1,9 +1,16 @@
 """evoctl train | resume | eval | report | envs | config.
 
-Bad input (unknown keys or values, wrong types, missing files, a run directory holding something else) ends with
-one line on stderr per problem, naming the field, and exit status 2, never a traceback. A cluster that cannot be
-reached or loses every worker ends the same way with status 1; no run directory is created before the cluster
-answers.
+Every error is one line on stderr (one per problem of a config), never a traceback, and an exit status:
+- 2, bad input: unknown keys or values, wrong types, missing files, a run directory holding something else, a run
+  directory another process trains (`evoctl.lock` names it), a run none of whose checkpoints reads (each file
+  named with its reason);
+- 1, the run failed: a cluster that cannot be reached or loses every worker (no run directory is created before
+  the cluster answers), a checkpoint or metrics file that cannot be written (a full disk, a read-only volume, an
+  I/O error), a diverging PPO update; the newest checkpoint on disk is intact and `evoctl resume` continues from
+  it;
+- 143 / 130, stopped by SIGTERM / SIGINT: the unit in flight finishes, the last completed unit is checkpointed,
+  and the line says how to continue (`evoctl resume RUN_DIR`, which ends bitwise where the uninterrupted run
+  would); a second signal exits at once.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
+EXIT_FAILED = 1
 EVERY_S = 30.0  # seconds between two status lines where stderr is not a terminal (evoctl.training.progress)
 
 
@@ -135,25 +143,59 @@ def executor_for(cfg, args):
     return RayExecutor.start(cfg, workers=workers, address=getattr(args, "address", None))
 
 
-def _train_loop(cfg, args, open_run) -> int:
+def _train_loop(cfg, args, open_run, stop) -> int:
     """Start the executor (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
-    be reached leaves no run directory behind. The progress goes to stderr: a bar on a terminal, else status lines."""
+    be reached leaves no run directory behind. The progress goes to stderr: a bar on a terminal, else status lines.
+    `stop`: the StopSignals the loop polls."""
     from evoctl.learn.schedule import PPO_PHASE
     from evoctl.runtime.environment import runtime_line
     from evoctl.training.progress import reporter
 
     print(runtime_line(), flush=True)
     executor = executor_for(cfg, args)
+    stop.install()  # again: Ray's ray.init sets a SIGTERM handler of its own
     try:
         run, state = open_run()
         schedule = run.ec.schedule
         start = run.progress(state) if state is not None else schedule.progress(0, PPO_PHASE, 0, schedule.alphas[0])
         with reporter(schedule, start, sys.stderr, args.status_every) as progress:
-            run.train(state, executor, progress=progress)
+            run.train(state, executor, progress=progress, should_stop=stop)
     finally:
         executor.close()
     print(f"done: {run.dir}  (evaluate with: evoctl eval {_evaluated(run)})")
     return 0
+
+
+def _training(args, body) -> int:
+    """`body(stop, locks, session)` under the stop signals and the run directory's locks, which go with it however
+    it ends: SIGTERM / SIGINT stop the run (`Interrupted` -> 143 / 130, one line), a second one exits at once."""
+    from evoctl.rundir import RunLocks
+    from evoctl.training.stop import Interrupted, StopSignals, exit_status, flush_and_exit, signal_name
+
+    locks = RunLocks(f"evoctl {args.command}")
+    session = {"dir": None}  # the run directory, once known
+
+    def exit_now(signum):
+        where = session["dir"] or "RUN_DIR"
+        print(f"evoctl: second {signal_name(signum)}: exiting at once; the newest checkpoint on disk is intact "
+              f"(continue with: evoctl resume {where})", file=sys.stderr, flush=True)
+        locks.release()
+        flush_and_exit(exit_status(signum))
+
+    with StopSignals(exit_now) as stop:
+        try:
+            return body(stop, locks, session)
+        except Interrupted as err:
+            where = session["dir"] or "RUN_DIR"
+            if err.checkpoint is None and err.units_done == 0:
+                done = "before its first unit"
+            else:
+                done = f"after unit {err.units_done}/{err.units_total}, checkpointed"
+            print(f"evoctl: stopped by {signal_name(err.signum)} {done}; continue with: evoctl resume {where}",
+                  file=sys.stderr, flush=True)
+            return exit_status(err.signum)
+        finally:
+            locks.release()
 
 
 def _evaluated(run) -> Path:
@@ -172,8 +214,9 @@ def _load(args):
 
 
 def cmd_train(args) -> int:
-    from evoctl.rundir import is_continued_by
+    from evoctl.rundir import check_new, is_continued_by
     from evoctl.training import Run, RunGroup
+    from evoctl.training.group import seed_dir
 
     args.status_every = status_every(args.status_every)
     cfg = _load(args)
@@ -185,41 +228,62 @@ def cmd_train(args) -> int:
 
     units_for(cfg)  # builds the env and its controller: per-joint gains are checked before any run dir
     if continuing:  # the same command run again (a job's retry, a restarted pod): the same run, continued
-        return _continue(run_dir, args, cfg, "continuing")
+        return _training(args, lambda stop, locks, session: _continue(run_dir, args, cfg, "continuing", stop,
+                                                                       locks, session))
 
-    def create():
-        run = (Run if cfg.seeds is None else RunGroup).create(run_dir, cfg)
-        print(f"run directory: {run.dir}")
-        return run, None
+    def body(stop, locks, session):
+        def create():
+            d = Path(run_dir)
+            for lock_dir in [d] + [seed_dir(d, s) for s in cfg.seeds or ()]:
+                lock_dir.mkdir(parents=True, exist_ok=True)
+                locks.add(lock_dir)
+            check_new(d)  # again, now that it is ours: another `train` may have filled it meanwhile
+            run = (Run if cfg.seeds is None else RunGroup).create(d, cfg)
+            session["dir"] = run.dir
+            print(f"run directory: {run.dir}", flush=True)
+            return run, None
 
-    return _train_loop(cfg, args, create)
+        return _train_loop(cfg, args, create, stop)
+
+    return _training(args, body)
 
 
 def _open_run(run_dir, group: bool = False, settings=None):
     """Open a run (with `group`, or a group of seeds) at its newest valid checkpoint, saying which bad files were
-    passed over. `settings`: the config to continue with (`Run.open`)."""
+    passed over; a run whose checkpoints none reads is an error naming each file and why. `settings`: the config to
+    continue with (`Run.open`)."""
+    from evoctl.rundir import unreadable
     from evoctl.training import Run, open_training_run
 
     run, state, warnings = open_training_run(run_dir, settings) if group else Run.open(run_dir)
+    if state is None and run.rejected:
+        raise UsageError(unreadable(run.dir, list(run.rejected)))
+    if state is None and run.checkpoints.list():
+        raise UsageError(f"{run.dir}: no unit that every seed of the group has a checkpoint of (nothing was deleted)")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return run, state
 
 
-def _continue(run_dir, args, settings, verb: str) -> int:
-    """Train the run (or group) in `run_dir` to its end from its newest valid checkpoint, with `settings` if given."""
+def _continue(run_dir, args, settings, verb: str, stop, locks, session) -> int:
+    """Train the run (or group) in `run_dir` to its end from its newest valid checkpoint, with `settings` if given,
+    holding its locks."""
+    from evoctl.training.group import seed_dir
+
+    locks.add(run_dir)  # before anything is read: the state must be the one this process goes on from
     run, state = _open_run(run_dir, group=True, settings=settings)
+    for s in run.cfg.seeds or ():
+        locks.add(seed_dir(run.dir, s))
+    session["dir"] = run.dir
     if state is None:
-        if run.checkpoints.list():
-            raise UsageError(f"{run.dir}: no valid checkpoint to continue from (nothing was deleted)")
         print(f"{run.dir}: no checkpoint yet; starting from the beginning", file=sys.stderr)
     else:
         info = run.progress(state)
         if info["phase"] == "done":
             print(f"{run.dir}: trained to the end already  (evaluate with: evoctl eval {_evaluated(run)})")
             return 0
-        print(f"{verb} {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}")
-    return _train_loop(run.cfg, args, lambda: (run, state))
+        print(f"{verb} {run.dir} at section {info['section'] + 1} {info['phase']} step {info['step']}", flush=True)
+    return _train_loop(run.cfg, args, lambda: (run, state), stop)
 
 
 def cmd_resume(args) -> int:
@@ -233,7 +297,8 @@ def cmd_resume(args) -> int:
         if not d.is_dir():
             raise UsageError(f"{d}: no such run directory")
         settings = with_settings(read_config(d), args.overrides)
-    return _continue(args.run_dir, args, settings, "resuming")
+    return _training(args, lambda stop, locks, session: _continue(args.run_dir, args, settings, "resuming", stop,
+                                                                   locks, session))
 
 
 def cmd_eval(args) -> int:
@@ -277,27 +342,37 @@ def _error(err: Exception) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line (`argv`, default sys.argv[1:]) to an exit status. Called without `argv`, as the process's
+    entry, it may end the process itself (after the status line, with that status) rather than return."""
     args = _parser().parse_args(argv)
     from evoctl.config import ConfigError
-    from evoctl.io.checkpoint import CheckpointError
+    from evoctl.io.checkpoint import CheckpointError, WriteError
     from evoctl.rundir import RunDirError
+    from evoctl.runtime.compile import background_work_running
     from evoctl.service.errors import ServiceError
+    from evoctl.training.run import Diverged
+    from evoctl.training.stop import flush_and_exit
 
     if args.command in ("train", "resume", "eval", "report"):
         from evoctl.runtime.environment import use_compilation_cache
 
         use_compilation_cache()
     try:
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
     except (ConfigError, RunDirError, UsageError, CheckpointError) as err:
         _error(err)
-        return EXIT_USAGE
-    except ServiceError as err:
+        code = EXIT_USAGE
+    except (ServiceError, WriteError, Diverged) as err:
         _error(err)
-        return 1
+        code = EXIT_FAILED
     except KeyboardInterrupt:
         print("evoctl: interrupted; the newest checkpoint is intact (evoctl resume continues)", file=sys.stderr)
-        return 130
+        code = 130
+    if argv is None and background_work_running():
+        # The process's own entry (argv from the command line): a compile still running in a daemon thread would
+        # abort Python's shutdown, and a stopped run has no use for it. Nothing else is left to do.
+        flush_and_exit(code)
+    return code
 
 
 if __name__ == "__main__":
