@@ -1,13 +1,20 @@
 # evoctl on Kubernetes: a KubeRay RayJob that brings up a Ray cluster, runs `evoctl train` as its job, and tears
-# the cluster down when the run ends. Needs the KubeRay operator (v1 CRDs) and an image with the project
-# installed (deploy/Dockerfile):
+# the cluster down when the run ends. Needs the KubeRay operator (v1 CRDs; v1.2.0 or later for backoffLimit), an
+# image with the project installed (deploy/Dockerfile), and the two claims of deploy/volumes.yaml:
 #
 #   docker build -f deploy/Dockerfile -t REGISTRY/evoctl:0.1.0 . && docker push REGISTRY/evoctl:0.1.0
+#   kubectl apply -f deploy/volumes.yaml
 #   kubectl apply -f deploy/rayjob.yaml
 #   kubectl logs -f job/evoctl-train              # the submitter's view of the job's output
 #
-# Checkpoints go to the PersistentVolumeClaim `evoctl-runs` mounted on the head at /runs (the driver runs there),
-# so a run outlives its cluster: resume with the same manifest and entrypoint `evoctl resume /runs/reacher1d-s0`.
+# Checkpoints go to the claim `evoctl-runs`, mounted on the head at /runs (the driver runs there), so a run
+# outlives its cluster. A failed job is retried up to backoffLimit times, each time on a new RayCluster with the
+# same entrypoint: `evoctl train CONFIG --run-dir /runs/...` continues the run in that directory from its newest
+# checkpoint (and refuses, exit 2, if the directory holds a run of another config).
+#
+# Multi-host GPU determinism: every Ray node mounts the claim `evoctl-cache` (ReadWriteMany) at /cache and runs
+# with JAX_COMPILATION_CACHE_DIR=/cache/jax, so all processes load the executables (and XLA's autotuning
+# results) the first compile stored there; see deploy/README.md, "GPU runs and determinism".
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -16,7 +23,7 @@ spec:
   entrypoint: evoctl train /home/ray/evoctl/configs/reacher1d.yaml --run-dir /runs/reacher1d-s0
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600
-  backoffLimit: 0
+  backoffLimit: 2
   rayClusterSpec:
     rayVersion: "2.61.0"
     headGroupSpec:
@@ -30,18 +37,24 @@ spec:
           containers:
             - name: ray-head
               image: REGISTRY/evoctl:0.1.0
+              env:
+                - {name: JAX_COMPILATION_CACHE_DIR, value: /cache/jax}
               resources:
                 requests: {cpu: "2", memory: 8Gi}
                 limits: {cpu: "2", memory: 8Gi}
               volumeMounts:
                 - {name: runs, mountPath: /runs}
+                - {name: cache, mountPath: /cache}
           volumes:
             - name: runs
               persistentVolumeClaim: {claimName: evoctl-runs}
+            - name: cache
+              persistentVolumeClaim: {claimName: evoctl-cache}
     workerGroupSpecs:
       - groupName: gpu
-        # Scale with `kubectl patch rayjob evoctl-train --type merge -p ...replicas` or enableInTreeAutoscaling;
-        # the pool uses new nodes from the generation after their workers have compiled.
+        # KubeRay does not pass changes of a RayJob's rayClusterSpec to its running RayCluster: to scale a running
+        # job, patch the RayCluster named in the RayJob's .status.rayClusterName (deploy/README.md, "Kubernetes").
+        # The pool uses new nodes from the generation after their workers have compiled.
         replicas: 2
         minReplicas: 0
         maxReplicas: 8
@@ -51,6 +64,13 @@ spec:
             containers:
               - name: ray-worker
                 image: REGISTRY/evoctl:0.1.0
+                env:
+                  - {name: JAX_COMPILATION_CACHE_DIR, value: /cache/jax}
                 resources:
                   requests: {cpu: "8", memory: 32Gi, nvidia.com/gpu: "1"}
                   limits: {cpu: "8", memory: 32Gi, nvidia.com/gpu: "1"}
+                volumeMounts:
+                  - {name: cache, mountPath: /cache}
+            volumes:
+              - name: cache
+                persistentVolumeClaim: {claimName: evoctl-cache}
