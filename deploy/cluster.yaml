@@ -7,6 +7,13 @@
 #       --run-dir /home/ray/runs/reacher1d-s0
 #   ray down deploy/cluster.yaml
 #
+# Every node mounts a shared NFS filesystem (Amazon EFS: replace EFS_DNS_NAME below with your file system's DNS
+# name, e.g. fs-0123456789abcdef0.efs.us-west-2.amazonaws.com; its mount targets' security group must allow NFS,
+# port 2049, from the nodes) at /mnt/evoctl-cache, and every container runs with
+# JAX_COMPILATION_CACHE_DIR=/mnt/evoctl-cache/jax: all nodes load the executables (and XLA's autotuning results)
+# the first compile stored there, which multi-host GPU runs need for the same bits (deploy/README.md, "GPU runs
+# and determinism").
+#
 # See deploy/README.md. Versions match pyproject.toml: Ray 2.61.0, Python 3.11, JAX 0.10.2.
 cluster_name: evoctl
 
@@ -31,6 +38,8 @@ docker:
   pull_before_run: true
   run_options:
     - --ulimit nofile=65536:65536
+    - -v /mnt/evoctl-cache:/mnt/evoctl-cache
+    - -e JAX_COMPILATION_CACHE_DIR=/mnt/evoctl-cache/jax
 
 available_node_types:
   head:
@@ -64,6 +73,13 @@ rsync_exclude:
   - "**/.git"
   - "**/runs"
   - "**/__pycache__"
+
+# On each host, before its container starts: the shared cache filesystem (NFS 4.1, as EFS documents).
+initialization_commands:
+  - command -v mount.nfs4 || (sudo apt-get update && sudo apt-get install -y nfs-common)
+  - sudo mkdir -p /mnt/evoctl-cache
+  - mountpoint -q /mnt/evoctl-cache || sudo mount -t nfs4 -o nfsvers=4.1,rsize=1048576,wsize=1048576,hard,timeo=600,retrans=2 EFS_DNS_NAME:/ /mnt/evoctl-cache
+  - sudo mkdir -p /mnt/evoctl-cache/jax && sudo chmod 1777 /mnt/evoctl-cache/jax
 
 setup_commands:
   - pip install -e /home/ray/evoctl
