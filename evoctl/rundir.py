@@ -92,9 +92,11 @@ def _describe(holder: dict | None) -> str:
 class RunLock:
     """RUN_DIR/evoctl.lock, held while one process trains the run: its host, pid and start time in the file, and an
     exclusive `flock` on it. A second process is refused with the holder named. The lock goes with the process
-    (`release`, or the kernel's end of the flock); a file left by one that was killed (SIGKILL, a lost host) is
-    taken over when its pid is dead on this host. A file naming another host is not: only its host can tell whether
-    it lives, so the message says which file to remove once it is known to be gone."""
+    (`release`, or the kernel's end of the flock). A file left by one that was killed (SIGKILL, a lost host, a pod
+    rescheduled elsewhere) is taken over when its flock is free: a live holder holds it, on this host or, where the
+    filesystem shares flocks between hosts (a local disk, a ReadWriteOnce volume, NFSv4), on any. On a filesystem
+    without flock, only the pid tells: the file is taken over when its pid is dead on this host, and a file naming
+    another host is not (only that host can tell whether it lives; the message says which file to remove)."""
 
     def __init__(self, path: Path, fd: int):
         self.path, self._fd = path, fd
@@ -123,6 +125,7 @@ class RunLock:
 
     @classmethod
     def _take(cls, d: Path, path: Path, fd: int, command: str) -> "RunLock | None":
+        flocked = True
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -131,14 +134,14 @@ class RunLock:
         except OSError as err:
             if err.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
                 raise
-            # no flock on this filesystem: the file's pid alone tells
+            flocked = False  # no flock on this filesystem: the file's pid alone tells
         try:
             if os.stat(path).st_ino != os.fstat(fd).st_ino:
                 return None  # released (unlinked) between our open and our flock
         except FileNotFoundError:
             return None
         holder = _read(fd)
-        if holder is not None and not cls._stale(holder):
+        if holder is not None and not flocked and not cls._stale(holder):
             if holder.get("host") != socket.gethostname():
                 raise RunDirLocked(f"{d}: in use by {_describe(holder)}; if that process is gone, remove {path}")
             raise RunDirLocked(f"{d}: in use by {_describe(holder)}; wait for it to end, or stop it "

@@ -8,6 +8,7 @@ the `evoctl` subprocesses find them in the persistent compilation cache."""
 from __future__ import annotations
 
 import errno
+import fcntl
 import json
 import os
 import re
@@ -166,7 +167,7 @@ def test_a_second_process_on_a_run_directory_is_refused(finished, capsys):
     assert not (finished / LOCK_FILE).exists()
 
 
-def test_a_stale_lock_is_taken_over_and_another_hosts_is_not(finished, capsys):
+def test_a_stale_lock_is_taken_over_and_another_hosts_only_where_flock_tells(finished, capsys, monkeypatch):
     dead = subprocess.Popen(["true"])
     dead.wait()
     lock = finished / LOCK_FILE
@@ -178,9 +179,19 @@ def test_a_stale_lock_is_taken_over_and_another_hosts_is_not(finished, capsys):
                                 "started": "2026-01-01T00:00:00+00:00", "proc_start": "another boot:1"}))
     assert main(["resume", str(finished), "--in-process"]) == 0  # a live pid, but no longer the process that locked
     assert not lock.exists()
-    lock.write_text(json.dumps({"host": "elsewhere", "pid": dead.pid, "command": "evoctl resume",
-                                "started": "2026-01-01T00:00:00+00:00"}))
+    elsewhere = json.dumps({"host": "elsewhere", "pid": dead.pid, "command": "evoctl resume",
+                            "started": "2026-01-01T00:00:00+00:00"})
+    lock.write_text(elsewhere)  # a pod rescheduled onto another node: its flock went with it
+    assert main(["resume", str(finished), "--in-process"]) == 0
+    assert not lock.exists()
+    # Where the filesystem has no flock, only the lock's host can tell whether it lives: refused, naming the file.
+    lock.write_text(elsewhere)
     capsys.readouterr()
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, "no locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
     assert main(["resume", str(finished), "--in-process"]) == 2
     err = one_line(capsys.readouterr().err)
     assert "on elsewhere" in err and f"if that process is gone, remove {lock}" in err
