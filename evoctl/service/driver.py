@@ -7,16 +7,22 @@ no state.
 
 Ray: `--address`, else `service.address`, else RAY_ADDRESS joins that cluster (under `ray job submit` RAY_ADDRESS
 is set); otherwise a local Ray sized to this machine starts, its dashboard bound to `service.dashboard_host`
-(127.0.0.1 unless asked otherwise).
+(127.0.0.1 unless asked otherwise). That local Ray is for this process only: every one of its processes (GCS,
+raylet, workers, agents) listens on loopback, and it takes only a token made for this run (Ray's token
+authentication), held in this process's environment (inherited by Ray's processes), never written to a file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import secrets
 import socket
 import warnings
 
 import ray
+import ray._private.ray_constants as ray_constants
+from ray._raylet import AuthenticationTokenLoader
 
 from evoctl.runtime.units import units_for
 from evoctl.service.errors import ServiceError
@@ -41,6 +47,53 @@ def _unreachable(address: str, timeout_s: float = 5.0) -> bool:
         return True
 
 
+# The environment of the local Ray this process started, and what it replaced (restored by `disconnect`).
+_LOCAL_ENV_SAVED: dict[str, str | None] | None = None
+
+
+@contextlib.contextmanager
+def _loopback_node():
+    """Ray's own switch for a machine-local cluster (its default on macOS and Windows): the node's address is
+    127.0.0.1, so the GCS, raylet, workers and agents bind loopback only. Read by this process while `ray.init`
+    starts the node, and by the processes it starts (from the environment)."""
+    saved, saved_env = ray_constants.ENABLE_RAY_CLUSTER, os.environ.get(ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    os.environ[ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR] = "0"
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved
+        _set_env(ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR, saved_env)
+
+
+def _set_env(name: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = value
+
+
+def _use_run_token() -> None:
+    """Token authentication with a fresh token for this run: RAY_AUTH_TOKEN outranks RAY_AUTH_TOKEN_PATH and
+    ~/.ray/auth_token, so no file holds it."""
+    global _LOCAL_ENV_SAVED
+    new = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    _LOCAL_ENV_SAVED = {name: os.environ.get(name) for name in new}
+    os.environ.update(new)
+    AuthenticationTokenLoader.instance().reset_cache()  # a token loaded earlier in this process is not this one
+
+
+def disconnect() -> None:
+    """Shut down Ray; after a local Ray `connect` started, the environment it set is restored."""
+    global _LOCAL_ENV_SAVED
+    ray.shutdown()
+    if _LOCAL_ENV_SAVED is not None:
+        for name, value in _LOCAL_ENV_SAVED.items():
+            _set_env(name, value)
+        _LOCAL_ENV_SAVED = None
+        AuthenticationTokenLoader.instance().reset_cache()
+
+
 def connect(cfg, address: str | None = None) -> bool:
     """Join or start Ray (a session already open in this process is kept). True when this call started it."""
     if ray.is_initialized():
@@ -55,8 +108,12 @@ def connect(cfg, address: str | None = None) -> bool:
             if address:
                 ray.init(address=address)
             else:
-                ray.init(dashboard_host=cfg.service.dashboard_host)
+                _use_run_token()
+                with _loopback_node():
+                    ray.init(dashboard_host=cfg.service.dashboard_host)
     except (ConnectionError, RuntimeError, ValueError) as err:
+        if not address:
+            disconnect()
         where = address or "a local Ray"
         raise ServiceError(f"cannot start or join Ray ({where}): {' '.join(str(err).split())[:200]}") from None
     return True
@@ -96,4 +153,4 @@ class RayExecutor:
         if self.learner is not None:
             self.learner.close()
         if self._owns_ray:
-            ray.shutdown()
+            disconnect()
