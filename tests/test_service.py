@@ -187,8 +187,12 @@ def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch)
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
     monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    for name in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN"):  # a local start sets them (tests/test_security.py)
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(driver, "_LOCAL_ENV_SAVED", None)
     assert driver.connect(cfg) is True
     assert calls[-1] == {"dashboard_host": "127.0.0.1"}
+    assert os.environ["RAY_AUTH_MODE"] == "token" and len(os.environ["RAY_AUTH_TOKEN"]) == 64
     driver.connect(load_config(TINY, ["service.dashboard_host=0.0.0.0"]))
     assert calls[-1] == {"dashboard_host": "0.0.0.0"}
     nobody = f"127.0.0.1:{_free_port()}"

@@ -78,7 +78,8 @@ def _use_run_token() -> None:
     ~/.ray/auth_token, so no file holds it."""
     global _LOCAL_ENV_SAVED
     new = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
-    _LOCAL_ENV_SAVED = {name: os.environ.get(name) for name in new}
+    if _LOCAL_ENV_SAVED is None:  # else still ours, from a start that did not end in `disconnect`
+        _LOCAL_ENV_SAVED = {name: os.environ.get(name) for name in new}
     os.environ.update(new)
     AuthenticationTokenLoader.instance().reset_cache()  # a token loaded earlier in this process is not this one
 
