@@ -9,6 +9,9 @@
 # (pip install "jax[cuda12]==0.10.2" in the venv) and get one ES worker per GPU; CPU nodes one per core.
 cluster_name: evoctl-local
 
+# Ray's token authentication on every node (see deploy/cluster.yaml and deploy/README.md).
+auth_mode: token
+
 provider:
   type: local
   head_ip: 10.0.0.10

@@ -10,6 +10,11 @@
 # See deploy/README.md. Versions match pyproject.toml: Ray 2.61.0, Python 3.11, JAX 0.10.2.
 cluster_name: evoctl
 
+# Ray's token authentication on every node: `ray up` ships this machine's token (RAY_AUTH_TOKEN, else
+# RAY_AUTH_TOKEN_PATH, else ~/.ray/auth_token, created there if none) to the head, which passes it to the workers,
+# and starts every node with RAY_AUTH_MODE=token. `ray job submit` here uses the same token.
+auth_mode: token
+
 max_workers: 8
 upscaling_speed: 1.0
 idle_timeout_minutes: 10

@@ -8,6 +8,11 @@
 #
 # Checkpoints go to the PersistentVolumeClaim `evoctl-runs` mounted on the head at /runs (the driver runs there),
 # so a run outlives its cluster: resume with the same manifest and entrypoint `evoctl resume /runs/reacher1d-s0`.
+#
+# Token authentication (authOptions, KubeRay v1.5.1 or later): the operator creates a Secret holding a random token
+# and sets RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (from that Secret) in every Ray container and in the submitter,
+# so every request to the GCS, the dashboard and its job API needs the token. Reach the dashboard with
+# `kubectl port-forward svc/<raycluster>-head-svc 8265:8265` and the token (deploy/README.md).
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -19,9 +24,12 @@ spec:
   backoffLimit: 0
   rayClusterSpec:
     rayVersion: "2.61.0"
+    authOptions:
+      mode: token
     headGroupSpec:
-      # KubeRay reaches the job server through the head's ClusterIP service, so it listens on the pod's address;
-      # the service is not exposed outside the cluster (use `kubectl port-forward svc/...-head-svc 8265`).
+      # KubeRay's submitter reaches the job server through the head's ClusterIP service, so the dashboard listens
+      # on the pod's address, not 127.0.0.1, and takes only requests with the token; the service is not exposed
+      # outside the cluster (`kubectl port-forward`, never a LoadBalancer or an Ingress).
       rayStartParams:
         dashboard-host: "0.0.0.0"
         num-cpus: "2"
