@@ -15,6 +15,11 @@
 # Multi-host GPU determinism: every Ray node mounts the claim `evoctl-cache` (ReadWriteMany) at /cache and runs
 # with JAX_COMPILATION_CACHE_DIR=/cache/jax, so all processes load the executables (and XLA's autotuning
 # results) the first compile stored there; see deploy/README.md, "GPU runs and determinism".
+#
+# Token authentication (authOptions, KubeRay v1.5.1 or later): the operator creates a Secret holding a random token
+# and sets RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (from that Secret) in every Ray container and in the submitter,
+# so every request to the GCS, the dashboard and its job API needs the token. Reach the dashboard with
+# `kubectl port-forward svc/<raycluster>-head-svc 8265:8265` and the token (deploy/README.md).
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -26,9 +31,12 @@ spec:
   backoffLimit: 2
   rayClusterSpec:
     rayVersion: "2.61.0"
+    authOptions:
+      mode: token
     headGroupSpec:
-      # KubeRay reaches the job server through the head's ClusterIP service, so it listens on the pod's address;
-      # the service is not exposed outside the cluster (use `kubectl port-forward svc/...-head-svc 8265`).
+      # KubeRay's submitter reaches the job server through the head's ClusterIP service, so the dashboard listens
+      # on the pod's address, not 127.0.0.1, and takes only requests with the token; the service is not exposed
+      # outside the cluster (`kubectl port-forward`, never a LoadBalancer or an Ingress).
       rayStartParams:
         dashboard-host: "0.0.0.0"
         num-cpus: "2"
