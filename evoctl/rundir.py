@@ -25,12 +25,20 @@ from pathlib import Path
 import jax
 import yaml
 
+import evoctl
 from evoctl.config import RESULT_FREE, Config, from_dict, result_differences
 from evoctl.io.checkpoint import CheckpointError, CheckpointManager, read_metadata, skipped_warnings
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.runtime.units import units_for
 
 FORMAT = "evoctl-run/1"
+
+
+def checkpoint_metadata(cfg: Config, progress: dict, runtime: dict) -> dict:
+    """The `evoctl.metadata` of a run's checkpoint (docs/checkpoint-format.md §1): the format, the evoctl version
+    that wrote it, the fully resolved config (every key, defaults included), the progress and the runtime."""
+    return {"format": FORMAT, "evoctl": evoctl.__version__, "config": cfg.model_dump(mode="json"),
+            "progress": progress, "runtime": runtime}
 
 
 LOCK_FILE = "evoctl.lock"

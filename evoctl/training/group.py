@@ -109,8 +109,7 @@ class RunGroup(Run):
         last = None
         for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints)):
             one = seed_state(host, i)
-            meta = {"format": rundir.FORMAT, "config": cfg.model_dump(mode="json"), "progress": progress,
-                    "runtime": runtime_info()}
+            meta = rundir.checkpoint_metadata(cfg, progress, runtime_info())
             score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
             last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
         self.last_checkpoint = last

@@ -124,8 +124,7 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        meta = {"format": rundir.FORMAT, "config": self.cfg.model_dump(mode="json"), "progress": progress,
-                "runtime": runtime_info()}
+        meta = rundir.checkpoint_metadata(self.cfg, progress, runtime_info())
         score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
         self.last_checkpoint = self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
         return self.last_checkpoint
