@@ -7,6 +7,7 @@ an unknown key gets the nearest known one as a suggestion.
 
 from __future__ import annotations
 
+import copy
 import difflib
 import json
 import types
@@ -441,6 +442,73 @@ def _validate(data: dict, problems: list[str] | None = None) -> Config:
 
 def from_dict(data: dict) -> Config:
     return _validate(data)
+
+
+# --- configs written by earlier versions ------------------------------------------------------------------------
+# A run's config is stored whole (every key, defaults filled in) in each of its checkpoints and in its config.yaml,
+# and validated strictly when read back. A key renamed or reshaped later would make old runs unreadable, so every
+# such change gets an entry here, in the order the changes were made, and configs read from a run (`from_stored`:
+# rundir.read_config, the report's cache) pass through `migrate` before validation. An entry is
+# (old dotted key, new dotted key) for a rename, or (old dotted key, function) where the function gets the old
+# key's value and the config dict (the old key already removed) and writes the new form into the dict. An entry
+# applies only where its old key is present, so it applies to every config of before the change whatever version
+# wrote it, and never to one written after: an old key's name may not be used again for another key.
+# Keys that are only *added* need no entry when their default keeps what earlier runs did (their configs lack the
+# key and get the default); a new key whose default would change an old run's results needs an entry
+# (None, function): called on every config, it writes the old behaviour's value where the key is missing (configs
+# written since have the key). A changed default needs nothing: the old value is stored.
+Migration = tuple[typing.Optional[str], typing.Union[str, typing.Callable[[Any, dict], None]]]
+MIGRATIONS: list[Migration] = []
+
+
+def _pop(data: dict, key: str) -> tuple[bool, Any]:
+    """Remove the dotted `key` from the nested `data`: (whether it was there, its value)."""
+    *parents, last = key.split(".")
+    node = data
+    for p in parents:
+        node = node.get(p) if isinstance(node, dict) else None
+    if not isinstance(node, dict) or last not in node:
+        return False, None
+    return True, node.pop(last)
+
+
+def _has(data: dict, key: str) -> bool:
+    node: Any = data
+    for p in key.split("."):
+        if not isinstance(node, dict) or p not in node:
+            return False
+        node = node[p]
+    return True
+
+
+def migrate(data: dict) -> dict:
+    """A copy of the config dict `data`, written by any earlier evoctl, in today's keys (MIGRATIONS, in order).
+    A config holding both a renamed key and its new name is an error (ConfigError naming both)."""
+    out = copy.deepcopy(data)  # the caller's dict stays as it was
+    for old, new in MIGRATIONS:
+        if old is None:
+            new(None, out)
+            continue
+        found, value = _pop(out, old)
+        if not found:
+            continue
+        if isinstance(new, str):
+            if _has(out, new):
+                raise ConfigError(f"{old}: renamed to {new}, and the config has both")
+            *parents, last = new.split(".")
+            node = out
+            for p in parents:
+                node = node.setdefault(p, {})
+            node[last] = value
+        else:
+            new(value, out)
+    return out
+
+
+def from_stored(data: dict) -> Config:
+    """A config read from a run (a checkpoint's metadata, a run's config.yaml), written by this or any earlier
+    evoctl: migrated (`migrate`), then validated like any other."""
+    return _validate(migrate(data))
 
 
 def with_overrides(cfg: Config, overrides: list[str]) -> Config:

@@ -26,7 +26,7 @@ import jax
 import yaml
 
 import evoctl
-from evoctl.config import RESULT_FREE, Config, from_dict, result_differences
+from evoctl.config import RESULT_FREE, Config, ConfigError, from_stored, result_differences
 from evoctl.io.checkpoint import CheckpointError, CheckpointManager, read_metadata, skipped_warnings
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.runtime.units import units_for
@@ -291,16 +291,22 @@ def unreadable(run_dir: Path, errors: list[CheckpointError]) -> str:
 
 
 def read_config(run_dir: Path) -> Config:
-    """The config of the newest checkpoint that has a readable one, else config.yaml."""
-    errors = []
+    """The config of the newest checkpoint that has a readable one, else config.yaml; either written by this or any
+    earlier evoctl (`config.from_stored` migrates renamed keys)."""
+    errors, invalid = [], []
     for path in reversed(CheckpointManager(run_dir, keep=1).list()):
         try:
-            return from_dict(read_metadata(path)["config"])
+            return from_stored(read_metadata(path)["config"])
         except CheckpointError as err:
             errors.append(err)
-        except Exception:  # noqa: BLE001 - a bad config is reported when the state is loaded
-            continue
+        except ConfigError as err:  # a key this evoctl does not know and no migration covers
+            invalid.append(f"{path.relative_to(run_dir)}: its config does not validate here: "
+                           + "; ".join(str(err).splitlines()))
+        except Exception as err:  # noqa: BLE001 - no config in its metadata, or not a mapping
+            invalid.append(f"{path.relative_to(run_dir)}: no readable config in its metadata ({type(err).__name__})")
     if not (run_dir / "config.yaml").is_file():
+        if invalid:
+            raise RunDirError(f"{run_dir}: " + "; ".join(invalid[:3]))
         if errors:
             raise RunDirError(unreadable(run_dir, errors))
         raise RunDirError(f"{run_dir}: not an evoctl run directory (no config.yaml, no checkpoint)")
@@ -310,7 +316,7 @@ def read_config(run_dir: Path) -> Config:
         raise RunDirError(f"{run_dir / 'config.yaml'}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(data, dict):
         raise RunDirError(f"{run_dir / 'config.yaml'}: expected a mapping of config keys")
-    return from_dict(data)
+    return from_stored(data)
 
 
 @dataclass(frozen=True)

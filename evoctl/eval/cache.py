@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from evoctl.config import from_dict
+from evoctl.config import from_stored
 from evoctl.eval import evaluate
 from evoctl.eval.stats import ci95
 from evoctl.io.checkpoint import CheckpointManager, read_metadata
@@ -93,7 +93,7 @@ def _peek(run_dir: Path):
     if not ckpts:
         return None, None
     try:
-        return from_dict(read_metadata(ckpts[-1])["config"]), ckpts[-1].name
+        return from_stored(read_metadata(ckpts[-1])["config"]), ckpts[-1].name
     except Exception:  # noqa: BLE001 - a bad newest file: the full open below reports it
         return None, None
 
