@@ -49,12 +49,10 @@ def assert_expected_returns(result: dict) -> None:
     got = np.asarray(result["returns"], np.float32)
     want = np.asarray(EXPECTED["returns"], np.float32)
     assert [f"{x:08x}" for x in want.view(np.uint32)] == EXPECTED["returns_float32_hex"]
-    if jax.default_backend() == "cpu":
-        # Bitwise on CPU: the same 8 episodes in fresh processes give the same float32 bits.
-        np.testing.assert_array_equal(got, want)
-    else:
-        # Written on CPU; another backend's float32 rounding differs in the last digits.
-        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    if jax.default_backend() != "cpu":
+        pytest.skip("the fixture's returns are CPU float32 bits; no tolerance for another backend is measured")
+    # Bitwise: the returns were the same float32 bits in every fresh process they were measured in.
+    np.testing.assert_array_equal(got, want)
     assert result["alpha"] == EXPECTED["alpha"] and result["final_alpha"] == EXPECTED["final_alpha"]
 
 

@@ -190,12 +190,14 @@ class Joints:
 
 
 def pd_gains(joints: Joints, control: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Kp from control.kp; Kd from control.kd, else 2 zeta sqrt(g Kp I) / g. Both are float32 in evoctl."""
+    """Kp from control.kp; Kd from control.kd, else 2 zeta sqrt(g K I) / g with K = control.kd_at_kp if set, else Kp.
+    Both are float32 in evoctl."""
     n = joints.n
     kp = np.broadcast_to(np.asarray(control["kp"], np.float64), (n,)).copy()
     if control.get("kd") is None:
         g = joints.gear
-        kd = 2.0 * control["damping_ratio"] * np.sqrt(g * kp * joints.inertia) / g
+        at = kp if control.get("kd_at_kp") is None else np.broadcast_to(np.asarray(control["kd_at_kp"], np.float64), (n,))
+        kd = 2.0 * control["damping_ratio"] * np.sqrt(g * at * joints.inertia) / g
     else:
         kd = np.broadcast_to(np.asarray(control["kd"], np.float64), (n,)).copy()
     return kp.astype(np.float32).astype(np.float64), kd.astype(np.float32).astype(np.float64)
