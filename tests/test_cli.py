@@ -124,8 +124,9 @@ def trained_run(tmp_path_factory):
 
 
 def test_eval_final_alpha_zero_is_beta_nn_alone_and_section_the_last_sections_blend(trained_run, capsys):
-    """One trained state, two controllers: `section` is the state's own blend (alpha = 1/K), bitwise as evaluating
-    BetaParams(beta_flat, state.alpha) directly; `zero` is beta_NN alone."""
+    """One trained state, two controllers: `section` (the default, bitwise) is the state's own blend (alpha = 1/K)
+    and `zero` beta_NN alone, each as evaluating BetaParams(beta_flat, alpha) directly (a program compiled apart:
+    to float32 rounding)."""
     from evoctl.control.bilevel import BetaParams
     from evoctl.eval.evaluate import evaluate_returns
 
@@ -139,7 +140,7 @@ def test_eval_final_alpha_zero_is_beta_nn_alone_and_section_the_last_sections_bl
         policy, params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
         keys = jax.random.split(jax.random.PRNGKey(5), 8)
         direct = jax.jit(jax.vmap(lambda k: ec.bilevel.episode_return(k, policy, params, beta)))(keys)
-        np.testing.assert_allclose(got, np.asarray(direct), rtol=1e-5)
+        np.testing.assert_allclose(got, np.asarray(direct), rtol=1e-5)  # another compile: float32 rounding
     assert not np.allclose(section, zero)
     assert main(["eval", str(trained_run), "--episodes", "8", "--json", "--final-alpha", "zero"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -22,10 +22,8 @@ from evoctl.config import Config
 from evoctl.io.checkpoint import CheckpointError, CheckpointManager, load_checkpoint, read_metadata
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
-from evoctl.learn.schedule import ES_PHASE, PHASE_NAMES
 from evoctl.learn.seeds import seed_state, stack
-from evoctl.runtime.environment import runtime_info
-from evoctl.training.run import Run, logged_values, scalars
+from evoctl.training.run import Run, logged_values, metrics_logger, scalars
 
 
 def seed_dir(run_dir: Path, seed: int) -> Path:
@@ -102,18 +100,9 @@ class RunGroup(Run):
             return group, stack(states), warnings
         return group, None, warnings
 
-    def _write(self, state: EvoState, wall_time: float) -> Path:
-        host = jax.device_get(state)
-        progress = self.progress(host)
-        progress["wall_time"] = wall_time
-        last = None
-        for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints)):
-            one = seed_state(host, i)
-            meta = rundir.checkpoint_metadata(cfg, progress, runtime_info())
-            score = float(one.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
-            last = manager.save(progress["units_done"], {"state": one}, meta, score=score)
-        self.last_checkpoint = last
-        return last
+    def _checkpoint_targets(self, host: EvoState) -> list[tuple[Config, CheckpointManager, EvoState]]:
+        return [(cfg, manager, seed_state(host, i))
+                for i, (cfg, manager) in enumerate(zip(self.seed_cfgs, self.seed_checkpoints))]
 
     def _nonfinite(self, finite) -> str | None:
         bad = [s for s, ok in zip(self.seeds, np.asarray(finite).reshape(-1)) if not ok]
@@ -122,8 +111,7 @@ class RunGroup(Run):
         return f" of seed{'s' if len(bad) > 1 else ''} {', '.join(str(s) for s in bad)} of the group"
 
     def _metrics_logger(self, units_done: int) -> _SeedLoggers:
-        truncate = {"ppo": units_done, "es": units_done, "section": units_done}
-        return _SeedLoggers([MetricsLogger(seed_dir(self.dir, s), truncate_after=truncate) for s in self.seeds])
+        return _SeedLoggers([metrics_logger(seed_dir(self.dir, s), units_done) for s in self.seeds])
 
     def _record(self, logger: _SeedLoggers, kind: str, info: dict, host_metrics: dict, extra: dict,
                 wall_time: float) -> dict:

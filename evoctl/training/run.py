@@ -63,6 +63,11 @@ def logged_values(values: dict, info: dict, extra: dict, wall_time: float) -> di
     return logged
 
 
+def metrics_logger(run_dir: Path, units_done: int) -> MetricsLogger:
+    """A run directory's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
+    return MetricsLogger(run_dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+
+
 class Run:
     def __init__(self, run_dir: str | Path, cfg: Config):
         self.dir = Path(run_dir)
@@ -124,10 +129,16 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        meta = rundir.checkpoint_metadata(self.cfg, progress, runtime_info())
-        score = float(host.section_best_fitness) if progress["phase"] == PHASE_NAMES[ES_PHASE] else None
-        self.last_checkpoint = self.checkpoints.save(progress["units_done"], {"state": host}, meta, score=score)
+        in_es = progress["phase"] == PHASE_NAMES[ES_PHASE]
+        for cfg, manager, one in self._checkpoint_targets(host):
+            meta = rundir.checkpoint_metadata(cfg, progress, runtime_info())
+            score = float(one.section_best_fitness) if in_es else None
+            self.last_checkpoint = manager.save(progress["units_done"], {"state": one}, meta, score=score)
         return self.last_checkpoint
+
+    def _checkpoint_targets(self, host: EvoState) -> list[tuple[Config, CheckpointManager, EvoState]]:
+        """Where a checkpoint of `host` goes: (config, manager, state) for each run directory it is written to."""
+        return [(self.cfg, self.checkpoints, host)]
 
     def _should_checkpoint(self, info: dict, kind: str) -> bool:
         """`info`: the state's progress, read once per unit."""
@@ -141,8 +152,7 @@ class Run:
 
     # --- metrics ------------------------------------------------------------------------------------------------
     def _metrics_logger(self, units_done: int) -> MetricsLogger:
-        """The run's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
-        return MetricsLogger(self.dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+        return metrics_logger(self.dir, units_done)
 
     def _record(self, logger, kind: str, info: dict, host_metrics: dict, extra: dict, wall_time: float) -> dict:
         """Log a unit's metrics (PPO updates, generations and section ends); returns them as plain floats."""
