@@ -1,0 +1,119 @@
+"""What the chaos and load tests of the Ray service share: a local cluster, the ES worker processes found through
+Ray's actor table (the GCS's: no dashboard needed), and a thread that SIGKILLs a random ES worker while it is
+evaluating a slice.
+
+The kills are event-driven, not timed: a worker is killed only while Ray titles its process `ray::ESWorker.evaluate`
+(it is in the middle of a slice), and never twice within `gap_s`, so a generation loses at most a worker or two and
+no slice comes near the pool's limit of workers lost on one slice (`workers.MAX_ATTEMPTS`)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import signal
+import threading
+import time
+from pathlib import Path
+
+import ray
+from ray._private import state as ray_state
+from ray.cluster_utils import Cluster
+
+from evoctl.service.driver import RayExecutor
+
+
+@contextlib.contextmanager
+def local_cluster(nodes: int, cpus_per_node: int):
+    """A head with no CPUs (the driver's) and `nodes` worker nodes, this process connected to it."""
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    added = [c.add_node(num_cpus=cpus_per_node) for _ in range(nodes)]
+    c.wait_for_nodes()
+    ray.init(address=c.address)
+    try:
+        yield c, added
+    finally:
+        ray.shutdown()
+        c.shutdown()
+
+
+def es_worker_pids() -> list[int]:
+    """The pids of the live ES worker actors of every job on this cluster (any driver's)."""
+    actors = ray_state.actors(actor_state_name="ALIVE").values()
+    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == "ESWorker" and a["Pid"])
+
+
+def evaluating(pid: int) -> bool:
+    """Whether the worker is inside `ESWorker.evaluate` now: Ray titles an actor's process `ray::CLASS.METHOD`
+    while a method runs (`ray::CLASS` between calls)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::ESWorker.evaluate")
+    except OSError:
+        return False
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+class WorkerKiller(threading.Thread):
+    """SIGKILLs a random ES worker caught mid-slice, then waits `gap_s` before the next; at most `max_kills`.
+    `victims` holds the pids killed. Used as a context manager: started on entry, stopped on exit."""
+
+    def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.02):
+        super().__init__(daemon=True, name="es-worker-killer")
+        self.gap_s, self.max_kills, self.poll_s = gap_s, max_kills, poll_s
+        self.rng = random.Random(seed)
+        self.victims: list[int] = []
+        self.stopped = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
+                busy = [pid for pid in es_worker_pids() if evaluating(pid)]
+                if not busy:
+                    self.stopped.wait(self.poll_s)
+                    continue
+                pid = self.rng.choice(busy)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+                    self.victims.append(pid)
+                self.stopped.wait(self.gap_s)
+        except BaseException as err:  # noqa: BLE001 - reported by `__exit__` in the test's thread
+            self.error = err
+
+    def __enter__(self) -> "WorkerKiller":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stopped.set()
+        self.join(timeout=30)
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+
+def wait_dead(pids, timeout_s: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return not any(alive(p) for p in pids)
+
+
+
+class Churning(RayExecutor):
+    """The Ray executor, calling `churn(generation)` (1, 2, ...) before each generation goes to the pool: where a
+    test changes the cluster or the pool between generations."""
+
+    def __init__(self, pool, learner, churn):
+        super().__init__(pool, learner)
+        self.churn, self.generation = churn, 0
+
+    def evaluate(self, state):
+        self.generation += 1
+        self.churn(self.generation)
+        return super().evaluate(state)
