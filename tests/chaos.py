@@ -86,6 +86,19 @@ class WorkerKiller(threading.Thread):
         except BaseException as err:  # noqa: BLE001 - reported by `__exit__` in the test's thread
             self.error = err
 
+    def stop(self) -> list[int]:
+        """Stop it (a kill in progress completes); the pids it killed. An error in the thread is raised here."""
+        self.stopped.set()
+        self.join(timeout=30)
+        if self.error is not None:
+            raise self.error
+        return self.victims
+
+    def finish(self, timeout_s: float = 30.0) -> list[int]:
+        """Give it up to `timeout_s` to reach `max_kills`, then stop it; the pids it killed."""
+        self.join(timeout=timeout_s)
+        return self.stop()
+
     def __enter__(self) -> "WorkerKiller":
         self.start()
         return self

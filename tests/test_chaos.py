@@ -77,9 +77,10 @@ def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(clus
         assert first.returncode == -signal.SIGKILL, "the run ended before section 3"
         killed_at = Run.open(run_dir)[0].progress(newest(run_dir))
         assert killed_at["section"] >= 1, killed_at
+        before_rerun = len(killer.victims)
         again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert len(killer.victims) >= 3, f"only {len(killer.victims)} workers killed"
+    assert before_rerun >= 2 and len(killer.victims) - before_rerun >= 1, (before_rerun, killer.victims)
     assert_same_bits(quiet, newest(run_dir))
     assert wait_dead(killer.victims)
 
@@ -104,9 +105,10 @@ def test_load_many_workers_joining_and_leaving_end_bitwise_the_quiet_run(cluster
             pool.scale(WORKERS)
             assert pool.wait_ready(timeout_s=READY_S) == WORKERS
         elif generation == 4:  # the killer catches them in this generation's slices
-            killers.append(WorkerKiller(gap_s=0.0, max_kills=3).__enter__())
+            killers.append(WorkerKiller(gap_s=0.0, max_kills=3))
+            killers[0].start()
         elif generation == 5:
-            killers[0].__exit__(None, None, None)
+            killers[0].stop()
             pool.scale("auto")
             joined.append(c.add_node(num_cpus=2))
             c.wait_for_nodes()
@@ -119,11 +121,10 @@ def test_load_many_workers_joining_and_leaving_end_bitwise_the_quiet_run(cluster
     finally:
         pool.close()
         learner.close()
-        for killer in killers:
-            killer.__exit__(None, None, None)
+        victims = [pid for killer in killers for pid in killer.finish()]
     assert_same_bits(quiet, state)
     used = [r["value"] for r in read_metrics(run.dir, "es", "workers")]
     assert used[:3] == [WORKERS, WORKERS // 2, WORKERS], used
-    assert len(killers[0].victims) == 3 and wait_dead(killers[0].victims)
+    assert len(victims) == 3 and wait_dead(victims)
     assert sum(r["value"] for r in read_metrics(run.dir, "es", "workers_lost")) >= 3 + 1, "the kills and the node"
     assert pool.lost - lost >= 4

@@ -23,7 +23,8 @@ import jax
 import numpy as np
 import pytest
 import ray
-from ray.cluster_utils import Cluster
+from bits import assert_same_bits
+from chaos import Churning, WorkerKiller, local_cluster, wait_dead
 
 from evoctl.config import ConfigError, load_config
 from evoctl.io.metrics import read_metrics
@@ -64,19 +65,6 @@ def final_params(state) -> dict:
     }
 
 
-def assert_same_bits(a: dict, b: dict) -> None:
-    assert a.keys() == b.keys()
-    for k in a:
-        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except OSError:
-        return False
-
-
 def es_metric(run_dir, name) -> list[float]:
     return [r["value"] for r in read_metrics(run_dir, "es", name)]
 
@@ -95,13 +83,8 @@ def reference(cfg, tmp_path_factory) -> dict:
 
 @pytest.fixture(scope="module")
 def cluster():
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
-    nodes = [c.add_node(num_cpus=2) for _ in range(2)]
-    c.wait_for_nodes()
-    ray.init(address=c.address)
-    yield c, nodes
-    ray.shutdown()
-    c.shutdown()
+    with local_cluster(nodes=2, cpus_per_node=2) as c:
+        yield c
 
 
 @pytest.fixture(scope="module")
@@ -333,10 +316,7 @@ def test_killed_and_hung_workers_change_nothing(cfg, reference, pool, learner, t
         pool.worker_timeout_s = cfg.service.worker_timeout_s
     assert_same_bits(final_params(state), reference)
     assert pool.lost - lost == 2 and sum(es_metric(run.dir, "workers_lost")) == 2
-    deadline = time.monotonic() + 60  # Ray ends the hung one (ray.kill) after its own grace period
-    while any(_alive(pid) for pid in victims) and time.monotonic() < deadline:
-        time.sleep(0.5)
-    assert not any(_alive(pid) for pid in victims)
+    assert wait_dead(victims, timeout_s=60)  # Ray ends the hung one (ray.kill) after its own grace period
 
 
 def test_no_worker_is_one_clear_error_and_the_checkpoint_stays(cfg, cluster, tmp_path):
@@ -385,6 +365,46 @@ def test_a_lost_node_changes_nothing_and_a_new_node_is_used(cfg, reference, clus
     assert np.array_equal(pool.evaluate(inputs), units.slice_fitness(inputs, 0, cfg.es.pop_size))
     assert pool.metrics()["workers"] == 3
     assert joined.node_id in {w["node_id"] for w in pool.worker_info()}
+
+
+# --- chaos and load (CI-sized; the long versions, with `evoctl train` itself killed, are in test_chaos.py) -------
+def test_chaos_workers_killed_mid_slice_change_nothing(cfg, reference, pool, learner, tmp_path):
+    """A random worker SIGKILLed while it evaluates its slice, in generations 2 and 5 (a worker caught late is
+    caught in the next generation): each lost worker's slice is rerun elsewhere, replacements join, and the run
+    ends with the in-process bits."""
+    pool.scale(3)
+    assert pool.wait_ready(3, READY_S) == 3
+    killers = []
+
+    def churn(generation: int) -> None:
+        if generation in (2, 5):
+            killers.append(WorkerKiller(max_kills=1))
+            killers[-1].start()
+
+    try:
+        run = Run.create(tmp_path / "chaos", cfg)
+        state = run.train(executor=Churning(pool, learner, churn))
+    finally:
+        victims = [pid for killer in killers for pid in killer.finish()]
+    assert_same_bits(final_params(state), reference)
+    assert len(set(victims)) == 2 and wait_dead(victims)
+    assert sum(es_metric(run.dir, "workers_lost")) == 2, "each kill cost the generation it hit one worker"
+
+
+def test_load_workers_joining_and_leaving_change_nothing(cfg, reference, pool, learner, tmp_path):
+    """Workers come and go between generations: 3, then 1 (the newest leave), then 3 again (they take slices once
+    compiled: the generation they are started in does not wait for them), then 2. The bits are the in-process ones,
+    each generation used the workers it had, and no worker that left was counted lost."""
+    pool.scale(3)
+    assert pool.wait_ready(3, READY_S) == 3
+    schedule = {2: lambda: pool.scale(1), 3: lambda: pool.scale(3),
+                4: lambda: pool.wait_ready(3, READY_S), 5: lambda: pool.scale(2)}
+    run = Run.create(tmp_path / "load", cfg)
+    state = run.train(executor=Churning(pool, learner, lambda generation: schedule.get(generation, int)()))
+    assert_same_bits(final_params(state), reference)
+    used = es_metric(run.dir, "workers")
+    assert used[:2] == [3, 1] and 1 <= used[2] <= 3 and used[3:] == [3, 2, 2], used
+    assert sum(es_metric(run.dir, "workers_lost")) == 0
 
 
 # --- a Ray job ----------------------------------------------------------------------------------------------------
