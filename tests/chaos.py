@@ -3,7 +3,7 @@ Ray's actor table (the GCS's: no dashboard needed), and a thread that SIGKILLs a
 evaluating a slice.
 
 The kills are event-driven, not timed: a worker is killed only while Ray titles its process `ray::ESWorker.evaluate`
-(it is in the middle of a slice), and never twice within `gap_s`, so a generation loses at most a worker or two and
+(it is in the middle of a slice), and never two within `gap_s`, so a generation loses at most a worker or two and
 no slice comes near the pool's limit of workers lost on one slice (`workers.MAX_ATTEMPTS`)."""
 
 from __future__ import annotations
@@ -37,17 +37,17 @@ def local_cluster(nodes: int, cpus_per_node: int):
         c.shutdown()
 
 
-def es_worker_pids() -> list[int]:
-    """The pids of the live ES worker actors of every job on this cluster (any driver's)."""
+def actor_pids(class_name: str = "ESWorker") -> list[int]:
+    """The pids of the live actors of `class_name` of every job on this cluster (any driver's)."""
     actors = ray_state.actors(actor_state_name="ALIVE").values()
-    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == "ESWorker" and a["Pid"])
+    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == class_name and a["Pid"])
 
 
-def evaluating(pid: int) -> bool:
-    """Whether the worker is inside `ESWorker.evaluate` now: Ray titles an actor's process `ray::CLASS.METHOD`
+def in_method(pid: int, method: str = "ESWorker.evaluate") -> bool:
+    """Whether the actor process is inside `method` now: Ray titles an actor's process `ray::CLASS.METHOD`
     while a method runs (`ray::CLASS` between calls)."""
     try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::ESWorker.evaluate")
+        return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0] == f"ray::{method}".encode()
     except OSError:
         return False
 
@@ -60,12 +60,14 @@ def alive(pid: int) -> bool:
 
 
 class WorkerKiller(threading.Thread):
-    """SIGKILLs a random ES worker caught mid-slice, then waits `gap_s` before the next; at most `max_kills`.
-    `victims` holds the pids killed. Used as a context manager: started on entry, stopped on exit."""
+    """SIGKILLs a random ES worker caught mid-slice (an actor caught in `method`), then waits `gap_s` before the
+    next; at most `max_kills`. `victims` holds the pids killed. As a context manager: started on entry, stopped on
+    exit."""
 
-    def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.02):
-        super().__init__(daemon=True, name="es-worker-killer")
-        self.gap_s, self.max_kills, self.poll_s = gap_s, max_kills, poll_s
+    def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.02,
+                 method: str = "ESWorker.evaluate"):
+        super().__init__(daemon=True, name=f"{method}-killer")
+        self.gap_s, self.max_kills, self.poll_s, self.method = gap_s, max_kills, poll_s, method
         self.rng = random.Random(seed)
         self.victims: list[int] = []
         self.stopped = threading.Event()
@@ -74,7 +76,7 @@ class WorkerKiller(threading.Thread):
     def run(self) -> None:
         try:
             while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
-                busy = [pid for pid in es_worker_pids() if evaluating(pid)]
+                busy = [pid for pid in actor_pids(self.method.split(".")[0]) if in_method(pid, self.method)]
                 if not busy:
                     self.stopped.wait(self.poll_s)
                     continue

@@ -58,7 +58,8 @@ def train_command(run_dir: Path, address: str, overrides: list[str], workers: in
 
 def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(cluster, tmp_path):
     """3 workers, 12 members in 3 chunks: every generation split three ways; a worker killed mid-slice every 2 s,
-    the driver SIGKILLed as section 3 starts and `evoctl train` run again on its run directory."""
+    the PPO learner once mid-update (Ray restarts it and retries the update), the driver SIGKILLed as section 3
+    starts and `evoctl train` run again on its run directory."""
     c, _ = cluster
     overrides = ["es.pop_size=12"]
     quiet = run_to_end(units_for(load_config(TINY, overrides)))
@@ -67,14 +68,16 @@ def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(clus
     with WorkerKiller(gap_s=2.0) as killer:
         first = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            for line in first.stderr:
-                if line.startswith("section 3/"):
-                    first.send_signal(signal.SIGKILL)
-                    break
+            with WorkerKiller(method="PPOLearner.update", max_kills=1) as learner_killer:
+                for line in first.stderr:
+                    if line.startswith("section 3/"):
+                        first.send_signal(signal.SIGKILL)
+                        break
             first.wait(timeout=60)
         finally:
             first.kill()
         assert first.returncode == -signal.SIGKILL, "the run ended before section 3"
+        assert len(learner_killer.victims) == 1, "the learner was not caught in an update"
         killed_at = Run.open(run_dir)[0].progress(newest(run_dir))
         assert killed_at["section"] >= 1, killed_at
         before_rerun = len(killer.victims)
