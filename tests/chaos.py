@@ -64,19 +64,23 @@ class WorkerKiller(threading.Thread):
     next; at most `max_kills`. `victims` holds the pids killed. As a context manager: started on entry, stopped on
     exit."""
 
-    def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.02,
-                 method: str = "ESWorker.evaluate"):
+    def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.002,
+                 method: str = "ESWorker.evaluate", list_every_s: float = 0.25):
         super().__init__(daemon=True, name=f"{method}-killer")
         self.gap_s, self.max_kills, self.poll_s, self.method = gap_s, max_kills, poll_s, method
+        self.list_every_s = list_every_s
         self.rng = random.Random(seed)
         self.victims: list[int] = []
         self.stopped = threading.Event()
         self.error: BaseException | None = None
 
     def run(self) -> None:
+        pids, listed = [], 0.0
         try:
             while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
-                busy = [pid for pid in actor_pids(self.method.split(".")[0]) if in_method(pid, self.method)]
+                if time.monotonic() - listed > self.list_every_s:  # the actor table is slow to read: the titles not
+                    pids, listed = actor_pids(self.method.split(".")[0]), time.monotonic()
+                busy = [pid for pid in pids if in_method(pid, self.method)]
                 if not busy:
                     self.stopped.wait(self.poll_s)
                     continue

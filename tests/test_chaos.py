@@ -57,34 +57,34 @@ def train_command(run_dir: Path, address: str, overrides: list[str], workers: in
 
 
 def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(cluster, tmp_path):
-    """3 workers, 12 members in 3 chunks: every generation split three ways; a worker killed mid-slice every 2 s,
-    the PPO learner once mid-update (Ray restarts it and retries the update), the driver SIGKILLed as section 3
-    starts and `evoctl train` run again on its run directory."""
+    """3 workers, 12 members in 3 chunks: every generation split three ways; a worker killed mid-slice at most every
+    second, the PPO learner once mid-update (Ray restarts it and retries the update), the driver SIGKILLed in
+    section 3 once two workers are down, and `evoctl train` run again on its run directory."""
     c, _ = cluster
     overrides = ["es.pop_size=12"]
     quiet = run_to_end(units_for(load_config(TINY, overrides)))
     run_dir = tmp_path / "run"
     command = train_command(run_dir, c.address, overrides, workers=3)
-    with WorkerKiller(gap_s=2.0) as killer:
+    with WorkerKiller(gap_s=1.0) as killer:
         first = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             with WorkerKiller(method="PPOLearner.update", max_kills=1) as learner_killer:
-                for line in first.stderr:
-                    if line.startswith("section 3/"):
+                for line in first.stderr:  # a status line a unit: killed in section 3, after two workers
+                    if line.startswith(("section 3/", "section 4/")) and len(killer.victims) >= 2:
                         first.send_signal(signal.SIGKILL)
                         break
             first.wait(timeout=60)
         finally:
             first.kill()
-        assert first.returncode == -signal.SIGKILL, "the run ended before section 3"
+        assert first.returncode == -signal.SIGKILL, f"the run ended first ({len(killer.victims)} workers killed)"
         assert len(learner_killer.victims) == 1, "the learner was not caught in an update"
         killed_at = Run.open(run_dir)[0].progress(newest(run_dir))
         assert killed_at["section"] >= 1, killed_at
         before_rerun = len(killer.victims)
         again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=1200)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert before_rerun >= 2 and len(killer.victims) - before_rerun >= 1, (before_rerun, killer.victims)
     assert_same_bits(quiet, newest(run_dir))
+    assert len(killer.victims) > before_rerun, "no worker of the second driver was killed"
     assert wait_dead(killer.victims)
 
 

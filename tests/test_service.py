@@ -369,7 +369,7 @@ def test_a_lost_node_changes_nothing_and_a_new_node_is_used(cfg, reference, clus
 
 # --- chaos and load (CI-sized; the long versions, with `evoctl train` itself killed, are in test_chaos.py) -------
 def test_chaos_workers_killed_mid_slice_change_nothing(cfg, reference, pool, learner, tmp_path):
-    """A random worker SIGKILLed while it evaluates its slice, in generations 2 and 5 (a worker caught late is
+    """A random worker SIGKILLed while it evaluates its slice, in generations 2 and 4 (a worker caught late is
     caught in the next generation): each lost worker's slice is rerun elsewhere, replacements join, and the run
     ends with the in-process bits."""
     pool.scale(3)
@@ -377,7 +377,7 @@ def test_chaos_workers_killed_mid_slice_change_nothing(cfg, reference, pool, lea
     killers = []
 
     def churn(generation: int) -> None:
-        if generation in (2, 5):
+        if generation in (2, 4):
             killers.append(WorkerKiller(max_kills=1))
             killers[-1].start()
 
