@@ -38,9 +38,11 @@ def local_cluster(nodes: int, cpus_per_node: int):
 
 
 def actor_pids(class_name: str = "ESWorker") -> list[int]:
-    """The pids of the live actors of `class_name` of every job on this cluster (any driver's)."""
-    actors = ray_state.actors(actor_state_name="ALIVE").values()
-    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == class_name and a["Pid"])
+    """The pids of the actors of `class_name`, of every job on this cluster (any driver's), that are alive or
+    still in their constructor."""
+    actors = ray_state.actors().values()
+    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == class_name and a["Pid"]
+                  and a["State"] in ("ALIVE", "PENDING_CREATION"))
 
 
 def in_method(pid: int, method: str = "ESWorker.evaluate") -> bool:

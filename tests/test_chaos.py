@@ -90,9 +90,9 @@ def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(clus
 
 def test_load_many_workers_joining_and_leaving_end_bitwise_the_quiet_run(cluster, tmp_path):
     """Every CPU a worker (4 members a worker, in chunks of 4: every worker gets a slice), then per generation:
-    half scaled away; all scaled back (they join as each compiles); three SIGKILLed mid-slice (replaced); a node
-    added under `service.workers: auto` (its workers join when compiled); a node removed (its workers lost with it
-    and, the target following the cluster, not replaced)."""
+    half scaled away; all scaled back, two of the newcomers SIGKILLed while they compile (replaced); three
+    SIGKILLed mid-slice (replaced); a node added under `service.workers: auto` (its workers join once compiled); a
+    node removed (its workers lost with it and, the target following the cluster, not replaced)."""
     c, nodes = cluster
     cfg = load_config(TINY, [f"es.pop_size={4 * WORKERS}"])
     quiet = run_to_end(units_for(cfg))
@@ -104,14 +104,16 @@ def test_load_many_workers_joining_and_leaving_end_bitwise_the_quiet_run(cluster
     def churn(generation: int) -> None:
         if generation == 2:
             pool.scale(WORKERS // 2)  # the newest leave
-        elif generation == 3:
-            pool.scale(WORKERS)
-            assert pool.wait_ready(timeout_s=READY_S) == WORKERS
+        elif generation == 3:  # two of the newcomers are SIGKILLed while they compile: replaced
+            with WorkerKiller(gap_s=0.0, max_kills=2, method="ESWorker.__init__") as compiling:
+                pool.scale(WORKERS)
+                assert pool.wait_ready(timeout_s=READY_S) == WORKERS
+            killers.append(compiling)
         elif generation == 4:  # the killer catches them in this generation's slices
             killers.append(WorkerKiller(gap_s=0.0, max_kills=3))
-            killers[0].start()
+            killers[-1].start()
         elif generation == 5:
-            killers[0].stop()
+            killers[-1].stop()
             pool.scale("auto")
             joined.append(c.add_node(num_cpus=2))
             c.wait_for_nodes()
@@ -128,6 +130,6 @@ def test_load_many_workers_joining_and_leaving_end_bitwise_the_quiet_run(cluster
     assert_same_bits(quiet, state)
     used = [r["value"] for r in read_metrics(run.dir, "es", "workers")]
     assert used[:3] == [WORKERS, WORKERS // 2, WORKERS], used
-    assert len(victims) == 3 and wait_dead(victims)
+    assert len(victims) == 2 + 3 and wait_dead(victims)
     assert sum(r["value"] for r in read_metrics(run.dir, "es", "workers_lost")) >= 3 + 1, "the kills and the node"
-    assert pool.lost - lost >= 4
+    assert pool.lost - lost >= 2 + 3 + 1
