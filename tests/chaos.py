@@ -80,7 +80,7 @@ class WorkerKiller(threading.Thread):
         pids, listed = [], 0.0
         try:
             while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
-                if time.monotonic() - listed > self.list_every_s:  # the actor table is slow to read: the titles not
+                if time.monotonic() - listed > self.list_every_s:  # a GCS call; the titles are cheap /proc reads
                     pids, listed = actor_pids(self.method.split(".")[0]), time.monotonic()
                 busy = [pid for pid in pids if in_method(pid, self.method)]
                 if not busy:
@@ -123,7 +123,6 @@ def wait_dead(pids, timeout_s: float = 60.0) -> bool:
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
     return not any(alive(p) for p in pids)
-
 
 
 class Churning(RayExecutor):

@@ -392,18 +392,18 @@ def test_chaos_workers_killed_mid_slice_change_nothing(cfg, reference, pool, lea
 
 
 def test_load_workers_joining_and_leaving_change_nothing(cfg, reference, pool, learner, tmp_path):
-    """Workers come and go between generations: 3, then 1 (the newest leave), then 3 again (they take slices once
-    compiled: the generation they are started in does not wait for them), then 2. The bits are the in-process ones,
-    each generation used the workers it had, and no worker that left was counted lost."""
+    """Workers come and go between generations: 3, then 2 (the newest leaves), then 3 again (a newcomer takes
+    slices once compiled: the generation it is started in does not wait for it), then 1. The bits are the
+    in-process ones, each generation used the workers it had, and no worker that left was counted lost."""
     pool.scale(3)
     assert pool.wait_ready(3, READY_S) == 3
-    schedule = {2: lambda: pool.scale(1), 3: lambda: pool.scale(3),
-                4: lambda: pool.wait_ready(3, READY_S), 5: lambda: pool.scale(2)}
+    schedule = {2: lambda: pool.scale(2), 3: lambda: pool.scale(3),
+                4: lambda: pool.wait_ready(3, READY_S), 5: lambda: pool.scale(1)}
     run = Run.create(tmp_path / "load", cfg)
-    state = run.train(executor=Churning(pool, learner, lambda generation: schedule.get(generation, int)()))
+    state = run.train(executor=Churning(pool, learner, lambda generation: schedule.get(generation, lambda: None)()))
     assert_same_bits(final_params(state), reference)
     used = es_metric(run.dir, "workers")
-    assert used[:2] == [3, 1] and 1 <= used[2] <= 3 and used[3:] == [3, 2, 2], used
+    assert used[:2] == [3, 2] and 2 <= used[2] <= 3 and used[3:] == [3, 1, 1], used
     assert sum(es_metric(run.dir, "workers_lost")) == 0
 
 
