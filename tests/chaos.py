@@ -3,8 +3,8 @@ Ray's actor table (the GCS's: no dashboard needed), and a thread that SIGKILLs a
 evaluating a slice.
 
 The kills are event-driven, not timed: a worker is killed only while Ray titles its process `ray::ESWorker.evaluate`
-(it is in the middle of a slice), and never two within `gap_s`, so a generation loses at most a worker or two and
-no slice comes near the pool's limit of workers lost on one slice (`workers.MAX_ATTEMPTS`)."""
+(it is in the middle of a slice), never two within `gap_s`, and never the last one alive, so no slice comes near the
+pool's limit of workers lost on one slice (`workers.MAX_ATTEMPTS`)."""
 
 from __future__ import annotations
 
@@ -37,12 +37,12 @@ def local_cluster(nodes: int, cpus_per_node: int):
         c.shutdown()
 
 
-def actor_pids(class_name: str = "ESWorker") -> list[int]:
-    """The pids of the actors of `class_name`, of every job on this cluster (any driver's), that are alive or
-    still in their constructor."""
+def actor_pids(class_name: str = "ESWorker") -> dict[int, str]:
+    """{pid: state} of the actors of `class_name`, of every job on this cluster (any driver's), that are alive
+    (`ALIVE`: constructed) or still in their constructor (`PENDING_CREATION`)."""
     actors = ray_state.actors().values()
-    return sorted(a["Pid"] for a in actors if a["ActorClassName"] == class_name and a["Pid"]
-                  and a["State"] in ("ALIVE", "PENDING_CREATION"))
+    return {a["Pid"]: a["State"] for a in actors if a["ActorClassName"] == class_name and a["Pid"]
+            and a["State"] in ("ALIVE", "PENDING_CREATION")}
 
 
 def in_method(pid: int, method: str = "ESWorker.evaluate") -> bool:
@@ -63,26 +63,32 @@ def alive(pid: int) -> bool:
 
 class WorkerKiller(threading.Thread):
     """SIGKILLs a random ES worker caught mid-slice (an actor caught in `method`), then waits `gap_s` before the
-    next; at most `max_kills`. `victims` holds the pids killed. As a context manager: started on entry, stopped on
-    exit."""
+    next; at most `max_kills`, and never one that would leave fewer than `keep` constructed actors of its class
+    alive (the pool's slices then never wait for a replacement to compile while each newcomer is killed in turn:
+    kills faster than replacements compile would stop the run by design, `workers.MAX_ATTEMPTS`). `victims` holds
+    the pids killed. As a context manager: started on entry, stopped on exit."""
 
     def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.002,
-                 method: str = "ESWorker.evaluate", list_every_s: float = 0.25):
+                 method: str = "ESWorker.evaluate", list_every_s: float = 0.25, keep: int = 1):
         super().__init__(daemon=True, name=f"{method}-killer")
         self.gap_s, self.max_kills, self.poll_s, self.method = gap_s, max_kills, poll_s, method
-        self.list_every_s = list_every_s
+        self.list_every_s, self.keep = list_every_s, keep
         self.rng = random.Random(seed)
         self.victims: list[int] = []
         self.stopped = threading.Event()
         self.error: BaseException | None = None
 
     def run(self) -> None:
-        pids, listed = [], 0.0
+        pids, listed = {}, 0.0
         try:
             while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
                 if time.monotonic() - listed > self.list_every_s:  # a GCS call; the titles are cheap /proc reads
                     pids, listed = actor_pids(self.method.split(".")[0]), time.monotonic()
-                busy = [pid for pid in pids if in_method(pid, self.method)]
+                    for pid in self.victims:  # the GCS may not know yet
+                        pids.pop(pid, None)
+                alive = sum(state == "ALIVE" for state in pids.values())
+                busy = [pid for pid in pids if in_method(pid, self.method)
+                        and (pids[pid] != "ALIVE" or alive - 1 >= self.keep)]
                 if not busy:
                     self.stopped.wait(self.poll_s)
                     continue
@@ -90,6 +96,7 @@ class WorkerKiller(threading.Thread):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
                     self.victims.append(pid)
+                pids.pop(pid)
                 self.stopped.wait(self.gap_s)
         except BaseException as err:  # noqa: BLE001 - reported by `__exit__` in the test's thread
             self.error = err
