@@ -2,11 +2,12 @@
 on its cluster). Sized by EVOCTL_CHAOS_NODES x EVOCTL_CHAOS_CPUS (default 2 x 4: fake CPUs, eight workers on two
 real cores; on a 16-core host, 4 x 4); the chaos test's kills at most every EVOCTL_CHAOS_GAP_S seconds (1).
 
-- Chaos: `evoctl train` drives a run on a local cluster while a thread SIGKILLs a random ES worker mid-slice every
-  few seconds; once, the driver itself is SIGKILLed and the same `evoctl train` is run again. It ends bitwise the
-  quiet (in-process) run, within the timeout.
-- Load: every CPU an ES worker, and workers joining and leaving during the run: scaled up and down, killed without
-  replacement, nodes added and removed under `service.workers: auto`. It ends bitwise the quiet run.
+- Chaos: `evoctl train` drives a run on a local cluster while a thread SIGKILLs a random ES worker mid-slice (at
+  most one a second) and, once, the PPO learner mid-update; once, the driver itself is SIGKILLed and the same
+  `evoctl train` is run again. It ends bitwise the quiet (in-process) run, within the timeout.
+- Load: every CPU an ES worker, and workers joining and leaving during the run: scaled up and down, SIGKILLed
+  while compiling and mid-slice, a node added under `service.workers: auto`, a node removed (its workers not
+  replaced). It ends bitwise the quiet run.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(clus
             first.wait(timeout=60)
         finally:
             first.kill()
-        assert first.returncode == -signal.SIGKILL, f"the run ended first ({len(killer.victims)} workers killed): {seen[-3:]}"
+        assert first.returncode == -signal.SIGKILL, f"the run ended first ({len(killer.victims)} killed): {seen[-3:]}"
         assert len(learner_killer.victims) == 1, "the learner was not caught in an update"
         killed_at = Run.open(run_dir)[0].progress(newest(run_dir))
         assert killed_at["section"] >= 1, killed_at
