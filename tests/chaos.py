@@ -2,8 +2,8 @@
 Ray's actor table (the GCS's: no dashboard needed), and a thread that SIGKILLs a random ES worker while it is
 evaluating a slice.
 
-The kills are event-driven, not timed: a worker is killed only while Ray titles its process `ray::ESWorker.evaluate`
-(it is in the middle of a slice), never two within `gap_s`, and never the last one alive, so no slice comes near the
+The kills are event-driven, not timed: a worker is killed while Ray titles its process `ray::ESWorker.evaluate` (it
+is in the middle of a slice), never two within `gap_s`, and never the last one alive, so no slice comes near the
 pool's limit of workers lost on one slice (`workers.MAX_ATTEMPTS`)."""
 
 from __future__ import annotations
@@ -66,20 +66,23 @@ class WorkerKiller(threading.Thread):
     next; at most `max_kills`, and never one that would leave fewer than `keep` constructed actors of its class
     alive (the pool's slices then never wait for a replacement to compile while each newcomer is killed in turn:
     kills faster than replacements compile would stop the run by design, `workers.MAX_ATTEMPTS`). `victims` holds
-    the pids killed. As a context manager: started on entry, stopped on exit."""
+    the pids killed. `idle_after_s`: with none caught in `method` for that long, a constructed one is killed
+    wherever it is (a slice can take milliseconds: this keeps the rate up on a fast machine). As a context manager:
+    started on entry, stopped on exit."""
 
     def __init__(self, gap_s: float = 2.0, max_kills: int | None = None, seed: int = 0, poll_s: float = 0.002,
-                 method: str = "ESWorker.evaluate", list_every_s: float = 0.25, keep: int = 1):
+                 method: str = "ESWorker.evaluate", list_every_s: float = 0.25, keep: int = 1,
+                 idle_after_s: float | None = None):
         super().__init__(daemon=True, name=f"{method}-killer")
         self.gap_s, self.max_kills, self.poll_s, self.method = gap_s, max_kills, poll_s, method
-        self.list_every_s, self.keep = list_every_s, keep
+        self.list_every_s, self.keep, self.idle_after_s = list_every_s, keep, idle_after_s
         self.rng = random.Random(seed)
         self.victims: list[int] = []
         self.stopped = threading.Event()
         self.error: BaseException | None = None
 
     def run(self) -> None:
-        pids, listed = {}, 0.0
+        pids, listed, since = {}, 0.0, time.monotonic()
         try:
             while not self.stopped.is_set() and (self.max_kills is None or len(self.victims) < self.max_kills):
                 if time.monotonic() - listed > self.list_every_s:  # a GCS call; the titles are cheap /proc reads
@@ -87,8 +90,10 @@ class WorkerKiller(threading.Thread):
                     for pid in self.victims:  # the GCS may not know yet
                         pids.pop(pid, None)
                 alive = sum(state == "ALIVE" for state in pids.values())
-                busy = [pid for pid in pids if in_method(pid, self.method)
-                        and (pids[pid] != "ALIVE" or alive - 1 >= self.keep)]
+                spare = [pid for pid in pids if pids[pid] != "ALIVE" or alive - 1 >= self.keep]
+                busy = [pid for pid in spare if in_method(pid, self.method)]
+                if not busy and self.idle_after_s is not None and time.monotonic() - since > self.idle_after_s:
+                    busy = [pid for pid in spare if pids[pid] == "ALIVE"]
                 if not busy:
                     self.stopped.wait(self.poll_s)
                     continue
@@ -98,6 +103,7 @@ class WorkerKiller(threading.Thread):
                     self.victims.append(pid)
                 pids.pop(pid)
                 self.stopped.wait(self.gap_s)
+                since = time.monotonic()
         except BaseException as err:  # noqa: BLE001 - reported by `__exit__` in the test's thread
             self.error = err
 

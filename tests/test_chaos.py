@@ -3,8 +3,9 @@ on its cluster). Sized by EVOCTL_CHAOS_NODES x EVOCTL_CHAOS_CPUS (default 2 x 4:
 real cores; on a 16-core host, 4 x 4); the chaos test's kills at most every EVOCTL_CHAOS_GAP_S seconds (1).
 
 - Chaos: `evoctl train` drives a run on a local cluster while a thread SIGKILLs a random ES worker mid-slice (at
-  most one a second) and, once, the PPO learner mid-update; once, the driver itself is SIGKILLed and the same
-  `evoctl train` is run again. It ends bitwise the quiet (in-process) run, within the timeout.
+  most one a second; an idle one if none is caught in a slice for a second) and, once, the PPO learner; once, the
+  driver itself is SIGKILLed and the same `evoctl train` is run again. It ends bitwise the quiet (in-process) run,
+  within the timeout.
 - Load: every CPU an ES worker, and workers joining and leaving during the run: scaled up and down, SIGKILLed
   while compiling and mid-slice, a node added under `service.workers: auto`, a node removed (its workers not
   replaced). It ends bitwise the quiet run.
@@ -59,18 +60,19 @@ def train_command(run_dir: Path, address: str, overrides: list[str], workers: in
 
 
 def test_chaos_killed_workers_and_a_killed_driver_end_bitwise_the_quiet_run(cluster, tmp_path):
-    """3 workers, 12 members in 3 chunks: every generation split three ways; a worker killed mid-slice at most every
-    GAP_S, the PPO learner once mid-update (Ray restarts it and retries the update), the driver SIGKILLed in
-    section 3 once two workers are down, and `evoctl train` run again on its run directory."""
+    """3 workers, 12 members in 3 chunks: every generation split three ways. A worker killed mid-slice at most
+    every GAP_S (an idle one where none is caught in a slice for GAP_S); the PPO learner once, mid-update if caught
+    in one within 5 s (Ray restarts it and retries the update); the driver SIGKILLed in section 3 or 4 once two
+    workers are down, and `evoctl train` run again on its run directory."""
     c, _ = cluster
     overrides = ["es.pop_size=12"]
     quiet = run_to_end(units_for(load_config(TINY, overrides)))
     run_dir = tmp_path / "run"
     command = train_command(run_dir, c.address, overrides, workers=3)
-    with WorkerKiller(gap_s=GAP_S) as killer:
+    with WorkerKiller(gap_s=GAP_S, idle_after_s=GAP_S) as killer:
         first = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            with WorkerKiller(method="PPOLearner.update", max_kills=1, keep=0) as learner_killer:
+            with WorkerKiller(method="PPOLearner.update", max_kills=1, keep=0, idle_after_s=5.0) as learner_killer:
                 seen = []
                 for line in first.stderr:  # a status line a unit: killed in section 3, after two workers
                     seen.append(line)
