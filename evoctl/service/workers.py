@@ -242,7 +242,10 @@ class ESWorkerPool:
         if not self._ready():
             self._need_a_worker()
         ref = ray.put(inputs)  # once: every task reads this same object
-        slices = [_Slice(*s) for s in plan_slices(self.pop_size, self.chunk, len(self._ready()))]
+        # As many slices as workers are meant to be, not only those ready: with the pool short of workers (lost,
+        # still compiling), one worker's slice would be the whole population, which a newcomer could not share and
+        # whose every lost worker would count against it (MAX_ATTEMPTS).
+        slices = [_Slice(*s) for s in plan_slices(self.pop_size, self.chunk, max(len(self._ready()), self.target()))]
         fitness, tasks, used = self._farm(ref, slices)
         self._grow()  # replacements start compiling while the driver updates
         self._metrics = {
