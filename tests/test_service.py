@@ -393,8 +393,9 @@ def test_chaos_workers_killed_mid_slice_change_nothing(cfg, reference, pool, lea
 
 def test_load_workers_joining_and_leaving_change_nothing(cfg, reference, pool, learner, tmp_path):
     """Workers come and go between generations: 3, then 2 (the newest leaves), then 3 again (a newcomer takes
-    slices once compiled: the generation it is started in does not wait for it), then 1. The bits are the
-    in-process ones, each generation used the workers it had, and no worker that left was counted lost."""
+    slices once compiled: the generation it is started in does not wait for it, but is cut in 3 slices all the
+    same), then 1. The bits are the in-process ones, each generation used the workers it had, and no worker that
+    left was counted lost."""
     pool.scale(3)
     assert pool.wait_ready(3, READY_S) == 3
     schedule = {2: lambda: pool.scale(2), 3: lambda: pool.scale(3),
@@ -404,6 +405,7 @@ def test_load_workers_joining_and_leaving_change_nothing(cfg, reference, pool, l
     assert_same_bits(final_params(state), reference)
     used = es_metric(run.dir, "workers")
     assert used[:2] == [3, 2] and 2 <= used[2] <= 3 and used[3:] == [3, 1, 1], used
+    assert es_metric(run.dir, "worker_tasks")[2] == 3, "sliced for the target (3), not the workers ready (2)"
     assert sum(es_metric(run.dir, "workers_lost")) == 0
 
 
