@@ -36,7 +36,7 @@ rsync_exclude:
 
 setup_commands:
   - test -d ~/evoctl-venv || python3.11 -m venv ~/evoctl-venv
-  - ~/evoctl-venv/bin/pip install -e ~/evoctl
+  - ~/evoctl-venv/bin/pip install -c ~/evoctl/constraints.txt -e ~/evoctl  # the versions CI tests
   - grep -q evoctl-venv ~/.bashrc || echo 'export PATH=$HOME/evoctl-venv/bin:$PATH' >> ~/.bashrc
 
 # The dashboard stays on the head's loopback (`ray dashboard deploy/cluster-local.yaml` tunnels to it).

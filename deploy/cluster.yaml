@@ -87,7 +87,7 @@ initialization_commands:
   - sudo mkdir -p /mnt/evoctl-cache/jax && sudo chmod 1777 /mnt/evoctl-cache/jax
 
 setup_commands:
-  - pip install -e /home/ray/evoctl
+  - pip install -c /home/ray/evoctl/constraints.txt -e /home/ray/evoctl  # the versions CI tests
 
 worker_setup_commands:
   # JAX's CUDA plugin for the same JAX release (match it to the image's CUDA).
