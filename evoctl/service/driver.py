@@ -111,7 +111,9 @@ def connect(cfg, address: str | None = None) -> bool:
             else:
                 _use_run_token()
                 with _loopback_node():
-                    ray.init(dashboard_host=cfg.service.dashboard_host)
+                    # "local": always a new Ray of this run's own, never a cluster `ray start` left on this host
+                    # (ray.init would join that one, under another token and off loopback).
+                    ray.init(address="local", dashboard_host=cfg.service.dashboard_host)
     except (ConnectionError, RuntimeError, ValueError) as err:
         if not address:
             disconnect()
