@@ -21,3 +21,4 @@ es:
   chunk: 4
 eval:
   episodes: 8
+  every: 0  # no learning curve here (its evaluation compiles apart); its tests turn it on

@@ -203,6 +203,13 @@ class EvalConfig(_Strict):
     final_alpha: Literal["section", "zero"] = Field(
         "section", description="the evaluated controller's alpha: the last section's (1/K, what it was evolved at) "
         "or 0 (Algorithm 2's final alpha <- 1 - K/K: beta_NN alone); both come from the same trained state")
+    every: int = Field(
+        4, ge=0, description="learning curve (Figures 3-12): evaluate the policy being trained, rho acting with its "
+        "mode, after every this many PPO updates (counted over the run), at the start, at the end and after each "
+        "section that evolved beta_NN; recorded as metrics kind `eval`; 0 = off. Never changes the training")
+    curve_episodes: int = Field(
+        16, gt=0, description="learning curve: episodes of each evaluation during training (the first keys of "
+        "eval.seed's, the same episodes at every point)")
 
 
 class Config(_Strict):
@@ -240,14 +247,34 @@ class Config(_Strict):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)
 
 
-# Keys that cannot change what a run computes: where its work runs and how often it is checkpointed. A run may
-# continue (`evoctl train` on its run directory, `evoctl resume --set`) with other values of these, and only these.
-RESULT_FREE = ("service", "checkpoint")
+# Keys that cannot change what a run computes: where its work runs, how often it is checkpointed, and the learning
+# curve's evaluations (they read the state and draw from eval.seed, never the training's keys). A run may continue
+# (`evoctl train` on its run directory, `evoctl resume --set`) with other values of these, and only these. An entry is
+# a section (all its keys) or one dotted key.
+RESULT_FREE = ("service", "checkpoint", "eval.every", "eval.curve_episodes")
 
 
 def result_free(key: str) -> bool:
-    """Whether the dotted config key `key` cannot change a run's results (it lies under RESULT_FREE)."""
-    return key.split(".", 1)[0] in RESULT_FREE
+    """Whether the dotted config key `key` cannot change a run's results (it is, or lies under, a RESULT_FREE entry)."""
+    return any(key == k or key.startswith(k + ".") for k in RESULT_FREE)
+
+
+def result_free_text() -> str:
+    """RESULT_FREE as a user reads it: `service.*, checkpoint.*, eval.every, eval.curve_episodes`."""
+    return ", ".join(k if "." in k else f"{k}.*" for k in RESULT_FREE)
+
+
+def without_result_free(cfg: "Config") -> "Config":
+    """`cfg` with every RESULT_FREE key at its default: what two configs that compute the same run share."""
+    data = cfg.model_dump(mode="json")
+    defaults = Config().model_dump(mode="json")
+    for key in RESULT_FREE:
+        *parents, last = key.split(".")
+        node, default = data, defaults
+        for p in parents:
+            node, default = node[p], default[p]
+        node[last] = default[last]
+    return Config.model_validate(data)
 
 
 def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
@@ -525,7 +552,7 @@ def with_settings(cfg: Config, overrides: list[str]) -> Config:
     new = with_overrides(cfg, overrides)  # unknown keys and bad values first, all at once
     refused = [k for k in (item.split("=", 1)[0].strip() for item in overrides) if not result_free(k)]
     if refused:
-        allowed = " and ".join(f"{k}.*" for k in RESULT_FREE)
+        allowed = result_free_text()
         raise ConfigError("\n".join(f"{k}: cannot change when a run continues: it changes the results (only "
                                      f"{allowed} can; train a new run for another {k})" for k in refused))
     return new

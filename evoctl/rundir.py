@@ -26,7 +26,7 @@ import jax
 import yaml
 
 import evoctl
-from evoctl.config import RESULT_FREE, Config, ConfigError, from_stored, result_differences
+from evoctl.config import Config, ConfigError, from_stored, result_differences, result_free_text
 from evoctl.io.checkpoint import CheckpointError, CheckpointManager, read_metadata, skipped_warnings
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.runtime.units import units_for
@@ -275,7 +275,7 @@ def continue_with(run_dir: Path, cfg: Config, settings: Config | None) -> Config
     differ = result_differences(cfg, settings)
     if differ:
         raise RunDirError(_differences(run_dir, cfg, settings, differ) + "; only "
-                          + ", ".join(f"{k}.*" for k in RESULT_FREE) + " may change when a run continues")
+                          + result_free_text() + " may change when a run continues")
     write_config(run_dir, settings)
     return settings
 

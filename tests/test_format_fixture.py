@@ -29,7 +29,7 @@ EXPECTED = json.loads((FIXTURE / "expected.json").read_text())
 CKPT = FIXTURE / EXPECTED["checkpoint"]
 # Keys of today's config that the fixture's config lacks, each added after it was written with a default that
 # keeps what the fixture's run did (else add a migration to config.MIGRATIONS that writes the old value).
-ADDED_SINCE_FIXTURE: set[str] = set()
+ADDED_SINCE_FIXTURE: set[str] = {"eval.every", "eval.curve_episodes"}  # result-free: the learning curve
 
 
 def run_dir_of(tmp_path: Path, ckpt: Path = CKPT) -> Path:

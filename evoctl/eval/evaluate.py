@@ -12,18 +12,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoctl.eval.stats import ci95
-from evoctl.learn import ppo
-from evoctl.learn.evocontrol import EvoControl, EvoState
+from evoctl.learn.evocontrol import EvoControl, EvoState, evaluation_keys
 
 
 def policy_and_params(ec: EvoControl, state: EvoState):
-    if ec.cfg.method == "random":
-        return ppo.random_policy, ppo.random_params(ec.ppo.env.action_size)
-    return ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
+    return ec.policy_and_params(state)
 
 
 def episode_keys(seed: int, episodes: int) -> jax.Array:
-    return jax.random.split(jax.random.PRNGKey(seed), episodes)
+    return evaluation_keys(seed, episodes)
 
 
 def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, batch: int = 128,

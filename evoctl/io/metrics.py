@@ -41,7 +41,12 @@ SCHEMA = pa.schema(
 )
 COLUMNS = tuple(SCHEMA.names)
 
-__all__ = ["MetricsError", "MetricsLogger", "read_metrics", "read_metrics_table"]
+# The learning curve (Figures 3-12): rows of kind "eval", one step (units done) per evaluated state, with these names.
+CURVE_KIND = "eval"
+CURVE_NAMES = ("rho_steps", "env_steps", "return_mean", "return_std", "episodes", "alpha", "section")
+
+__all__ = ["CURVE_KIND", "CURVE_NAMES", "MetricsError", "MetricsLogger", "read_curve", "read_metrics",
+           "read_metrics_table"]
 
 
 class MetricsError(Exception):
@@ -81,6 +86,19 @@ def read_metrics(
     if name is not None:
         rows = [r for r in rows if r["name"] == name]
     return rows
+
+
+def read_curve(run_dir: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The run's learning curve: {"step": units done, and each of CURVE_NAMES}, arrays in training order (empty
+    arrays where the run has none)."""
+    points: dict[int, dict[str, float]] = {}
+    for r in read_metrics(run_dir, kind=CURVE_KIND):
+        points.setdefault(int(r["step"]), {})[r["name"]] = r["value"]
+    steps = sorted(s for s, v in points.items() if all(n in v for n in CURVE_NAMES))
+    out = {"step": np.asarray(steps, np.int64)}
+    for n in CURVE_NAMES:
+        out[n] = np.asarray([points[s][n] for s in steps], np.float64)
+    return out
 
 
 def _to_float(name: str, v: Any) -> float:
@@ -176,6 +194,11 @@ class MetricsLogger:
         if self._tb is not None:
             for n, v in items:
                 self._tb.add_scalar(f"{kind}/{n}", v, step, walltime=wt)
+
+    def steps(self, kind: str) -> set[int]:
+        """The steps that have rows of `kind` (kept from before, or logged since)."""
+        with self._lock:
+            return {s for k, s in zip(self._cols["kind"], self._cols["step"]) if k == kind}
 
     def table(self) -> pa.Table:
         """All rows (existing + buffered) as a pyarrow Table."""

@@ -173,6 +173,20 @@ class EvoControl:
         )
 
     # --- the trained controller -------------------------------------------------------------------------------
+    def policy_and_params(self, state: EvoState):
+        """rho as it is evaluated: its mode (the `random` baseline samples uniformly), and its parameters."""
+        if self.cfg.method == "random":
+            return ppo.random_policy, ppo.random_params(self.ppo.env.action_size)
+        return self.ppo.policy(deterministic=True), self.ppo.policy_params(state.ppo)
+
+    def evaluation_returns(self, state: EvoState, keys: jax.Array, final_alpha: str = "section") -> jax.Array:
+        """Undiscounted returns of one episode per key (`evaluation_keys`) of the controller `state` acts with
+        (`final_beta`): the appendix H protocol's episodes, and the learning curve's during training. Reads the
+        state only: its randomness is the keys'."""
+        policy, params = self.policy_and_params(state)
+        beta = self.final_beta(state, final_alpha)
+        return jax.vmap(lambda k: self.bilevel.episode_return(k, policy, params, beta))(keys)
+
     def final_beta(self, state: EvoState, final_alpha: str = "section") -> BetaParams:
         """The low-level controller `state` acts with: beta_NN blended with the PD law by the state's alpha
         (`section`: the last section's, which beta_NN was evolved at) or, for EvoControl, by 0 (`zero`: Algorithm 2's
@@ -180,3 +194,9 @@ class EvoControl:
         if final_alpha == "zero" and self.schedule.evocontrol:
             return BetaParams(state.beta_flat, jnp.zeros_like(state.alpha))
         return BetaParams(state.beta_flat, state.alpha)
+
+
+def evaluation_keys(seed: int, episodes: int) -> jax.Array:
+    """The evaluation episodes' keys: from `eval.seed` alone, never a training seed, so every run is scored on the
+    same episodes."""
+    return jax.random.split(jax.random.PRNGKey(seed), episodes)

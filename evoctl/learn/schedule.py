@@ -106,6 +106,32 @@ class Schedule:
         """Low-level environment steps of the whole run."""
         return self.env_steps(self.sections, DONE, 0)
 
+    @property
+    def updates_total(self) -> int:
+        return self.sections * self.updates_per_section
+
+    def ppo_updates_done(self, section: int, phase: int, step: int) -> int:
+        """PPO updates done up to (section, phase, step), over the whole run."""
+        if phase == DONE:
+            return self.updates_total
+        return section * self.updates_per_section + (step if phase == PPO_PHASE else self.updates_per_section)
+
+    def curve_point(self, every: int, section: int, phase: int, step: int) -> bool:
+        """Whether the learning curve evaluates the state at (section, phase, step), `every` PPO updates apart
+        (0: never): the start, every `every`-th update and the last, each section end that evolved beta_NN (beta
+        changed while rho did not), and the end. Where two positions hold the same parameters (an update and the
+        phase change after it) both are points and share one `units_done`: the loop evaluates that once."""
+        if every <= 0:
+            return False
+        if phase == DONE:
+            return True
+        if phase == PPO_PHASE and step == 0:
+            return section == 0 or self.evolves(section - 1)
+        if phase == ES_PHASE and step > 0:
+            return False
+        updates = self.ppo_updates_done(section, phase, step)
+        return updates % every == 0 or updates == self.updates_total
+
     def progress(self, section: int, phase: int, step: int, alpha: float) -> dict:
         """Plain-Python progress, for checkpoints' metadata, logs and the progress bar."""
         return {

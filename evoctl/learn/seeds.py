@@ -47,6 +47,10 @@ class SeedBatch:
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         return jax.vmap(lambda s: self.ec.end_section(s, evolved, done))(state)
 
+    def evaluation_returns(self, state: EvoState, keys: jax.Array) -> jax.Array:
+        """(seeds, len(keys)): every seed's controller on the same evaluation episodes."""
+        return jax.vmap(self.ec.evaluation_returns, in_axes=(0, None))(state, keys)
+
 
 def seed_state(state, i: int):
     """Seed i's state (or metrics) out of a batched pytree."""

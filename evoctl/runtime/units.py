@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evoctl.config import RESULT_FREE
-from evoctl.learn.evocontrol import EvoControl, EvoState
+from evoctl.config import without_result_free
+from evoctl.learn.evocontrol import EvoControl, EvoState, evaluation_keys
 from evoctl.learn.seeds import SeedBatch
 from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
 
@@ -41,6 +41,9 @@ class Units:
         self.start_es = jax.jit(algo.start_es)
         self.end_section = jax.jit(algo.end_section, static_argnums=(1, 2))
         self.generation_inputs = jax.jit(algo.es_inputs)  # on the device
+        # The learning curve's evaluation (state, episode keys) -> returns: plain jit, as the keys' count is a
+        # setting that cannot change results (eval.curve_episodes), not part of the program cache's key.
+        self.curve_returns = BackgroundCompiled(jax.jit(algo.evaluation_returns))
         self._background: list = []
 
     @property
@@ -68,11 +71,13 @@ class Units:
         return jax.tree_util.tree_structure(self.state_shapes())
 
     # --- compiling ahead of time ------------------------------------------------------------------------------
-    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True) -> None:
+    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True,
+                              curve_episodes: int = 0) -> None:
         """Start compiling, in background threads, the units a process will run: the initial state (`init`: not for
         a resumed run), the PPO update (`ppo`: not where a learner actor runs it), a chunk's fitness (`evaluate`: not
-        where ES workers run it) and PGPE's tell. Each call then finds its unit compiled, or waits for it; the ES
-        units compile while the PPO phase runs."""
+        where ES workers run it), PGPE's tell, and the learning curve's evaluation of `curve_episodes` episodes
+        (0: none). Each call then finds its unit compiled, or waits for it; the ES units compile while the PPO phase
+        runs."""
         schedule, state = self.ec.schedule, self.state_shapes
         started = self._background
         # In the order the loop needs them: lowering is serial (compile.LOWERING), XLA's compiles overlap.
@@ -91,6 +96,9 @@ class Units:
                 started.append(self.evaluate_chunk.compile_in_background(chunk_args))
             fitness = jax.ShapeDtypeStruct(self.fitness_shape, jnp.float32)
             started.append(self.tell.compile_in_background(lambda: (state(), fitness)))
+        if curve_episodes > 0:
+            keys = jax.eval_shape(lambda: evaluation_keys(0, curve_episodes))
+            started.append(self.curve_returns.compile_in_background(lambda: (state(), keys)))
 
     def wait_for_compiles(self) -> None:
         """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
@@ -139,7 +147,7 @@ def units_for(cfg) -> Units:
     """The process's compiled units of `cfg` (one per distinct config; built on first use). Configs that differ only
     in keys that cannot change results (`config.RESULT_FREE`: where the work runs, how often it is checkpointed)
     share them: a run continued with other workers or checkpoint settings compiles nothing again."""
-    key = cfg.model_copy(update={k: type(getattr(cfg, k))() for k in RESULT_FREE}).to_json()
+    key = without_result_free(cfg).to_json()
     with _UNITS_LOCK:
         units = _UNITS.get(key)
         if units is None:

@@ -45,6 +45,10 @@ class _SeedLoggers:
     def __init__(self, loggers: list[MetricsLogger]):
         self.loggers = loggers
 
+    def steps(self, kind: str) -> set[int]:
+        """The steps every seed has rows of `kind` at."""
+        return set.intersection(*(m.steps(kind) for m in self.loggers))
+
     def flush(self) -> None:
         for m in self.loggers:
             m.flush()
@@ -112,6 +116,9 @@ class RunGroup(Run):
 
     def _metrics_logger(self, units_done: int) -> _SeedLoggers:
         return _SeedLoggers([metrics_logger(seed_dir(self.dir, s), units_done) for s in self.seeds])
+
+    def _curve_loggers(self, logger: _SeedLoggers) -> list[MetricsLogger]:
+        return logger.loggers
 
     def _record(self, logger: _SeedLoggers, kind: str, info: dict, host_metrics: dict, extra: dict,
                 wall_time: float) -> dict:

@@ -27,11 +27,12 @@ import numpy as np
 from evoctl import rundir
 from evoctl.config import Config
 from evoctl.io.checkpoint import CheckpointManager
-from evoctl.io.metrics import MetricsLogger
+from evoctl.io.metrics import CURVE_KIND, MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, read_progress
 from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
+from evoctl.training.curve import LearningCurve
 from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import advance
 from evoctl.training.stop import Interrupted
@@ -65,7 +66,7 @@ def logged_values(values: dict, info: dict, extra: dict, wall_time: float) -> di
 
 def metrics_logger(run_dir: Path, units_done: int) -> MetricsLogger:
     """A run directory's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
-    return MetricsLogger(run_dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+    return MetricsLogger(run_dir, truncate_after={kind: units_done for kind in ("ppo", "es", "section", CURVE_KIND)})
 
 
 class Run:
@@ -161,6 +162,19 @@ class Run:
             logger.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
         return values
 
+    def _curve_loggers(self, logger) -> list[MetricsLogger]:
+        """The loggers of the run's seeds, in the order of a learning-curve evaluation's leading axis."""
+        return [logger]
+
+    def _record_curve(self, logger, curve: LearningCurve, points: list, wall_time: float) -> None:
+        """Log evaluated learning-curve points in each seed's metrics (a point a seed has already is not logged
+        again: a group stopped between its seeds' metrics writes)."""
+        loggers = self._curve_loggers(logger)
+        for info, returns in points:
+            for m, seed_returns in zip(loggers, np.asarray(returns).reshape(len(loggers), -1)):
+                if info["units_done"] not in m.steps(CURVE_KIND):
+                    m.log(CURVE_KIND, info["units_done"], {**curve.values(info, seed_returns), "wall_time": wall_time})
+
     # --- divergence ---------------------------------------------------------------------------------------------
     def _nonfinite(self, finite) -> str | None:
         """Whose PPO state is not finite ("" for the run's own; `finite`: the update's flag), or None."""
@@ -197,7 +211,8 @@ class Run:
         executor = InProcessExecutor(self.units) if executor is None else executor
         # This process's units compile in the background: the ES ones while the PPO phase runs.
         local = executor.local_units
-        self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local)
+        self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local,
+                                         curve_episodes=self.cfg.eval.curve_episodes if self.cfg.eval.every else 0)
         try:
             state = self._train(state, executor, progress, should_stop)
         except Interrupted:
@@ -222,22 +237,28 @@ class Run:
             saved = 0
         info = self.progress(state)
         metrics = self._metrics_logger(info["units_done"])
+        curve = LearningCurve(self.cfg, self.units, metrics.steps(CURVE_KIND))
+        curve.dispatch(state, info)
         try:
             while info["phase"] != PHASE_NAMES[DONE]:
                 if (signum := stop()) is not None:
                     if saved != info["units_done"]:
                         self.save_in_background(state, wall())
+                    self._record_curve(metrics, curve, curve.drain(), wall())
                     self.wait_for_saves()
                     raise Interrupted(signum, info["units_done"], info["units_total"], self.last_checkpoint)
                 at = (info["section"], PHASE_OF_NAME[info["phase"]], info["step"])
                 state, kind, unit_metrics = advance(self.units, state, executor, at)
-                # One transfer a unit for the counters and the metrics together.
-                info, host_metrics = read_progress(self.ec.schedule, state, unit_metrics)
+                # One transfer a unit for the counters, the metrics and the learning curve's returns together.
+                info, (host_metrics, curve_returns) = read_progress(self.ec.schedule, state,
+                                                                    (unit_metrics, curve.in_flight()))
                 host_metrics = dict(host_metrics)
                 if kind == "ppo":
                     self._check_finite(host_metrics, at)
                 extra = executor.metrics() if kind == "es" else {}
                 values = self._record(metrics, kind, info, host_metrics, extra, wall())
+                self._record_curve(metrics, curve, curve.take(curve_returns), wall())
+                curve.dispatch(state, info)  # runs on the device after this unit; read with the next one
                 if self._should_checkpoint(info, kind):
                     self.save_in_background(state, wall())
                     saved = info["units_done"]
@@ -248,6 +269,7 @@ class Run:
             self._close_after_error(metrics)
             raise
         try:
+            self._record_curve(metrics, curve, curve.drain(), wall())
             self.wait_for_saves()
         finally:
             metrics.close()
