@@ -1,7 +1,9 @@
 """The report's figures, one set per table: learning curves, state visitation and one trajectory per row.
 
 File names depend only on env / Kp / method / variant:
-  learning_curves_<env>[_kp<Kp>].png     training returns vs rho steps, one line per group (seed mean)
+  learning_curves_<env>[_kp<Kp>].png     Figures 3-12: evaluation return vs rho steps (the learning curve each run
+      recorded while it trained, `eval.every`), one line per group: the mean over its seeds, shaded +-1 std of the
+      evaluation episodes pooled over them; runs without a recorded curve draw their training returns instead
   state_visitation_<env>[_kp<Kp>].png    histogram of q over the recorded evaluation episodes
   trajectory_<env>[_kp<Kp>]_<method>[_<variant>].png  a_k, q, goal, u_t, r_t of one episode (no Kp in the name
       for the Kp-free methods: one figure serves every Kp table)
@@ -26,7 +28,7 @@ from evoctl.config import ENV_LABELS
 from evoctl.eval.cache import RunEval
 from evoctl.eval.stats import normalized_score
 from evoctl.eval.tables import Group, fmt, kp_slug, kp_text, table_title
-from evoctl.io.metrics import MetricsError, read_metrics
+from evoctl.io.metrics import MetricsError, read_curve, read_metrics
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +71,42 @@ def mean_curve(curves: list[tuple[np.ndarray, np.ndarray]]):
             np.asarray([np.max(v) for v in vals]))
 
 
+def pooled_curve(curves: list[dict]):
+    """Learning curves (`io.metrics.read_curve`'s dicts, or the same keys from a results file) of a group's seeds:
+    (rho steps, mean over the seeds, std of every seed's evaluation episodes pooled) at each evaluated point, in
+    training order. Points are matched by `step` (units done): two points may share a rho step (before and after an
+    ES phase, which evolves beta_NN without rho steps)."""
+    by_step: dict[int, list[tuple[float, float, float, float]]] = {}
+    for c in curves:
+        for row in zip(c["step"], c["rho_steps"], c["return_mean"], c["return_std"], c["episodes"]):
+            by_step.setdefault(int(row[0]), []).append(tuple(float(v) for v in row[1:]))
+    xs, means, stds = [], [], []
+    for step in sorted(by_step):
+        rho, m, s, n = (np.asarray(v) for v in zip(*by_step[step]))
+        total = float(n.sum())
+        # Law of total variance over the seeds' episodes: within-seed variance plus the spread of the seed means.
+        within = float(np.sum(np.where(n > 1, s**2 * (n - 1), 0.0)))
+        between = float(np.sum(n * (m - np.sum(n * m) / total) ** 2))
+        xs.append(int(rho[0]))
+        means.append(float(np.mean(m)))
+        stds.append(math.sqrt((within + between) / (total - 1)) if total > 1 else 0.0)
+    return np.asarray(xs, np.int64), np.asarray(means), np.asarray(stds)
+
+
+def evaluation_curves(g: Group) -> list[dict]:
+    """The learning curves the group's runs recorded (those with none, or an unreadable metrics file, left out)."""
+    curves = []
+    for r in g.runs:
+        try:
+            c = read_curve(r.run_dir)
+        except MetricsError as e:
+            log.warning("%s", e)
+            continue
+        if c["step"].size:
+            curves.append(c)
+    return curves
+
+
 # --- drawing ------------------------------------------------------------------------------------------------------
 def _figure(w: float, h: float) -> Figure:
     fig = Figure(figsize=(w, h), dpi=100, layout="constrained")
@@ -90,13 +128,27 @@ def _colors(n: int):
     return [cmap(i % cmap.N) for i in range(n)]
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n > 1 else ''}"
+
+
 def plot_learning_curves(t: dict, path: Path) -> Path:
+    """Figures 3-12 for table `t`: the recorded evaluation curves where its runs have them (else, for the whole
+    figure, the training returns of its PPO updates)."""
     fig = _figure(8, 4.5)
     ax = fig.add_subplot(1, 1, 1)
     groups = t["groups"]
-    for g, color in zip(groups, _colors(len(groups))):
+    recorded = [evaluation_curves(g) for g in groups]
+    evaluated = any(recorded)
+    for g, color, own in zip(groups, _colors(len(groups)), recorded):
         if g.method == "random":  # never trained: its evaluation return is the line
             ax.axhline(g.mean_return, color=color, ls="--", label=f"{g.label} (evaluation)")
+            continue
+        if evaluated:
+            if own:
+                xs, mean, std = pooled_curve(own)
+                ax.plot(xs, mean, color=color, marker=".", ms=3, label=f"{g.label} ({_seeds(len(own))})")
+                ax.fill_between(xs, mean - std, mean + std, color=color, alpha=0.2, lw=0)
             continue
         curves = []
         for r in g.runs:
@@ -108,12 +160,16 @@ def plot_learning_curves(t: dict, path: Path) -> Path:
         if not curves:
             continue
         xs, mean, lo, hi = mean_curve(curves)
-        ax.plot(xs, mean, color=color, label=f"{g.label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+        ax.plot(xs, mean, color=color, label=f"{g.label} ({_seeds(len(curves))})")
         if len(curves) > 1:
             ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
     ax.set_xlabel("ρ policy steps")
-    ax.set_ylabel("training episode return")
-    ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
+    if evaluated:
+        ax.set_ylabel("evaluation return R (mean over seeds, ±1 std shaded)")
+        ax.set_title(f"Evaluation return R vs ρ policy steps — {table_title(t).replace('`', '')}")
+    else:
+        ax.set_ylabel("training episode return")
+        ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     return _save(fig, path)
