@@ -13,7 +13,8 @@ fresh machine too) goes on where the last one stopped; `--dry-run` lists what wo
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
 (128 episodes, eval.seed). Every finished run is appended to OUT/reproduce-<budget>-<device>.jsonl with its
-wall time, so a run cut off by a time limit keeps what it finished; `evoctl report` (or --report) turns the run
+wall time and the learning curve it recorded while training (`curve`: `evoctl.io.metrics.read_curve`'s columns,
+which `evoctl.eval.plots.pooled_curve` takes), so a run cut off by a time limit keeps what it finished; `evoctl report` (or --report) turns the run
 directories into the tables.
 """
 
@@ -29,6 +30,7 @@ import jax
 
 from evoctl.config import load_config
 from evoctl.eval.evaluate import evaluate_returns, summary
+from evoctl.io.metrics import read_curve
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.seeds import seed_state
 from evoctl.training import RunGroup
@@ -153,6 +155,8 @@ def main(argv=None) -> int:
             if cfg.method == "evocontrol":  # Algorithm 2's last alpha <- 0 too, from the same trained state
                 zero = summary(ec, evaluate_returns(ec, one, cfg.eval.episodes, cfg.eval.seed, final_alpha="zero"), "zero")
                 row["alpha_zero"] = {k: zero[k] for k in ("mean_return", "ci95", "std_return", "returns")}
+            # The learning curve the seed recorded while training (eval.every): Figures 3-12 without the run dirs.
+            row["curve"] = {k: v.tolist() for k, v in read_curve(run_dir / f"s{seed}").items()}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"))
             with log_path.open("a") as f:

@@ -13,7 +13,7 @@ from evoctl.cli import main
 from bits import assert_same_bits, leaves
 
 from evoctl.config import load_config
-from evoctl.io.metrics import read_metrics
+from evoctl.io.metrics import read_curve, read_metrics
 from evoctl.learn.seeds import seed_state
 from evoctl.runtime.units import units_for
 from evoctl.service.driver import RayExecutor
@@ -35,7 +35,8 @@ class Kill(Exception):
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config(TINY, [f"seeds={SEEDS}"])
+    # With the learning curve on (eval.every: it cannot change the bits, so every comparison below holds with it).
+    return load_config(TINY, [f"seeds={SEEDS}", "eval.every=3", "eval.curve_episodes=2"])
 
 
 @pytest.fixture(scope="module")
@@ -67,11 +68,15 @@ def test_each_seed_of_a_group_is_that_seed_trained_alone(cfg, uninterrupted):
 
 def test_each_seed_has_an_ordinary_run_directory(cfg, uninterrupted):
     run, group = uninterrupted
+    curves = []
     for i, seed in enumerate(SEEDS):
         alone, state, warnings = Run.open(run.dir / f"s{seed}")
         assert not warnings and alone.cfg.seed == seed and alone.cfg.seeds is None
         assert_same_bits(state, seed_state(group, i))
         assert read_metrics(alone.dir, "es", "fitness_mean")
+        curves.append(read_curve(alone.dir))  # each seed's learning curve, at tests/test_curve.py's points
+        assert curves[-1]["step"].tolist() == [0, 5, 8, 10, 12, 14, 16]
+    assert len({tuple(c["return_mean"].tolist()) for c in curves}) == len(SEEDS)  # its own policy's returns
     assert main(["eval", str(run.dir / "s2"), "--episodes", "4"]) == 0
 
 
@@ -96,6 +101,9 @@ def test_a_group_killed_and_resumed_is_the_uninterrupted_group(cfg, uninterrupte
     assert state is not None and not warnings
     assert resumed.progress(state)["units_done"] < run.seed_checkpoints[0].counter_of(run.seed_checkpoints[0].list()[-1])
     assert_same_bits(reference, resumed.train(state))
+    for seed in SEEDS:  # each seed's learning curve: every point once
+        assert sorted(r["step"] for r in read_metrics(run.dir / f"s{seed}", "eval", "return_mean")) == [
+            0, 5, 8, 10, 12, 14, 16]
 
 
 def test_train_again_continues_a_group_bitwise(cfg, uninterrupted, tmp_path, capsys):
