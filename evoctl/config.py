@@ -208,8 +208,8 @@ class EvalConfig(_Strict):
         "mode, after every this many PPO updates (counted over the run), at the start, at the end and after each "
         "section that evolved beta_NN; recorded as metrics kind `eval`; 0 = off. Never changes the training")
     curve_episodes: int = Field(
-        16, gt=0, description="learning curve: episodes of each evaluation during training (the first keys of "
-        "eval.seed's, the same episodes at every point)")
+        16, gt=0, description="learning curve: episodes of each evaluation during training (keys split from "
+        "eval.seed: the same episodes at every point and in every run)")
 
 
 class Config(_Strict):
