@@ -171,6 +171,26 @@ def workers_setting(value, field: str = "service.workers"):
     return n
 
 
+class RhoESConfig(_Strict):
+    """PGPE of the high-level policy rho (`high_level: pgpe`, appendix J.8): its sizes and search settings."""
+
+    generations: int = Field(8, gt=0, description="rho's PGPE generations per section (with es.sections: K x this)")
+    pop_size: int = Field(256, gt=0, description="rho's PGPE population (antithetic pairs: even)")
+    rollouts: int = Field(1, gt=0, description="episodes per member; fitness is their mean return")
+    center_lr: float = Field(0.05, gt=0, description="Adam's learning rate for the search centre")
+    std_lr: float = Field(0.1, ge=0, description="learning rate of the search std")
+    init_std: float = Field(0.1, gt=0, description="the search std at the start")
+    std_max_change: float = Field(0.2, ge=0, description="largest relative change of the std per generation")
+    chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible)")
+
+    @field_validator("pop_size")
+    @classmethod
+    def _even(cls, v):
+        if v % 2:
+            raise ValueError("must be even (antithetic pairs)")
+        return v
+
+
 class ServiceConfig(_Strict):
     workers: int | Literal["auto"] = Field(
         "auto", description="ES workers: a number, or auto (one per GPU, else per CPU, following the cluster)")
@@ -212,12 +232,22 @@ class Config(_Strict):
         "evocontrol", description="evocontrol, or a baseline: a fixed PD law, direct torque or random actions")
     variant: Literal[VARIANTS] = Field(  # type: ignore[valid-type]
         "full_state", description="evocontrol's beta_NN inputs and outputs (Table 2)")
+    high_level: Literal["ppo", "pgpe"] = Field(
+        "ppo", description="how rho is trained: PPO (the paper), or PGPE over rho's actor network (the J.8 "
+        "ablation; sizes in rho_es; ppo.* then sets only the network's width)")
+    budget: Literal["rho_steps", "low_level_steps", "sequential_steps"] = Field(
+        "rho_steps", description="a baseline's training budget: ppo.total_steps rho steps (the paper's main "
+        "results), or as many low-level env steps (J.3.1) or sequential ones (J.3.2) as an EvoControl run of "
+        "budget_pop_size members with this config's es sizes and ppo.total_steps (docs/algorithm.md)")
+    budget_pop_size: int | None = Field(
+        None, gt=0, description="the es.pop_size of the EvoControl run a `budget` other than rho_steps matches")
     seed: int = Field(0, description="training seed")
     seeds: list[int] | None = Field(None, description="train these seeds together in one run (replaces seed)")
     env_options: EnvOptions = Field(EnvOptions(), description="options of one environment")
     control: ControlConfig = Field(ControlConfig(), description="the bi-level controller: rates and PD gains")
     ppo: PPOConfig = Field(PPOConfig(), description="PPO, the high-level policy rho")
     es: ESConfig = Field(ESConfig(), description="EvoControl's sections and PGPE, the low-level network beta_NN")
+    rho_es: RhoESConfig = Field(RhoESConfig(), description="PGPE of rho, with high_level: pgpe (appendix J.8)")
     service: ServiceConfig = Field(ServiceConfig(), description="where the work runs (Ray); never changes results")
     checkpoint: CheckpointConfig = Field(CheckpointConfig(), description="checkpoint cadence; never changes results")
     eval: EvalConfig = Field(EvalConfig(), description="evoctl eval's defaults")
@@ -231,6 +261,24 @@ class Config(_Strict):
             if len(set(v)) != len(v):
                 raise ValueError(f"each seed once, got {v}")
         return v
+
+    @model_validator(mode="after")
+    def _budget_and_high_level(self):
+        # Each rule names the key at fault (pydantic reports a model validator's error at `config`).
+        if self.budget != "rho_steps":
+            if self.method == "evocontrol":
+                raise ValueError("budget: a budget rule sets a baseline's steps; EvoControl's are its own "
+                                 "(set es.pop_size)")
+            if self.high_level != "ppo":
+                raise ValueError("budget: a budget rule sets PPO's rho steps; with high_level: pgpe the steps "
+                                 "are rho_es's")
+            if self.budget_pop_size is None:
+                raise ValueError(f"budget_pop_size: required with budget: {self.budget}")
+        elif self.budget_pop_size is not None:
+            raise ValueError("budget_pop_size: only used with budget: low_level_steps or sequential_steps")
+        if self.high_level == "pgpe" and self.method == "random":
+            raise ValueError("high_level: random has no rho to train")
+        return self
 
     def seed_config(self, seed: int) -> "Config":
         """The config of one seed of a group: an ordinary single-seed run's."""
@@ -387,6 +435,9 @@ def _problems(err: ValidationError) -> list[str]:
             msg = f"unknown value {e.get('input')!r}; expected {msg.removeprefix('Input should be ')}"
         elif rest:
             msg = f"element {rest[0]}: {msg}"
+        named, _, text = msg.partition(": ")
+        if field == "config" and text and named in config_keys():
+            field, msg = named, text  # a whole-config rule that names the key at fault (Config's model validator)
         lines.append(f"{field}: {msg}")
     return lines
 

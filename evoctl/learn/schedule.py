@@ -5,6 +5,13 @@ Section k (0-based) is a PPO phase of `updates_per_section` updates, then an ES 
 generations; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J.4 ablation). At alpha = 1 fitness
 cannot depend on beta_NN, so those generations are skipped (`evolves`). The non-EvoControl methods have one
 PPO-only section (`random`: no update at all) and alpha = 1 (no network).
+
+With `high_level: pgpe` (appendix J.8) a section's first phase is `rho_es.generations` PGPE generations of rho
+instead of PPO updates (`updates_per_section` counts either: the high-level phase's units), and every method,
+the baselines too, has `es.sections` sections, so rho gets K x rho_es.generations generations.
+
+A baseline's PPO rho steps follow `budget` (appendix J.3, `rho_steps`): ppo.total_steps, or as many low-level
+environment steps, in all or sequential, as an EvoControl run of `budget_pop_size` members (`budget_env_steps`).
 """
 
 from __future__ import annotations
@@ -33,17 +40,24 @@ class Schedule:
 
     @classmethod
     def from_config(cls, cfg, G: int, episode_steps: int) -> "Schedule":
+        """`G`: low-level steps per rho step of this method (1 for torque_hf)."""
         p, e = cfg.ppo, cfg.es
         evocontrol = cfg.method == "evocontrol"
-        sections = e.sections if evocontrol else 1
-        updates = 0 if cfg.method == "random" else max(p.total_steps // (p.num_envs * p.num_steps * sections), 1)
+        if cfg.high_level == "pgpe":
+            r = cfg.rho_es
+            sections, updates, steps_per_update = e.sections, r.generations, r.pop_size * r.rollouts * episode_steps
+        else:
+            sections = e.sections if evocontrol else 1
+            total = rho_steps(cfg, G, episode_steps)
+            updates = 0 if cfg.method == "random" else max(total // (p.num_envs * p.num_steps * sections), 1)
+            steps_per_update = p.num_envs * p.num_steps * G
         return cls(
             evocontrol=evocontrol,
             sections=sections,
             updates_per_section=updates,
             generations=e.generations if evocontrol else 0,
             linear_anneal=e.anneal == "linear",
-            steps_per_update=p.num_envs * p.num_steps * G,
+            steps_per_update=steps_per_update,
             steps_per_generation=e.pop_size * e.rollouts * episode_steps,
         )
 
@@ -117,6 +131,29 @@ class Schedule:
             "units_total": self.units_total,
             "env_steps": self.env_steps(section, phase, step),
         }
+
+
+# --- equal-compute budgets (appendix J.3) ----------------------------------------------------------------------
+def budget_env_steps(cfg, episode_steps: int) -> int:
+    """Low-level environment steps of the EvoControl run a baseline is matched to under `cfg.budget`: that run's
+    rho steps (ppo.total_steps) at control.G low-level steps each, plus its ES steps. `low_level_steps` (J.3.1)
+    counts every ES step, K x es.generations x budget_pop_size x es.rollouts x episode_steps; `sequential_steps`
+    (J.3.2) only those one after another, K x es.generations x episode_steps (members and rollouts run in
+    parallel). As the paper counts them, all K sections' generations count, although evoctl's EvoControl skips the
+    alpha = 1 ones (`Schedule.evolves`), and PPO's steps count whole in both rules."""
+    e = cfg.es
+    es_steps = e.sections * e.generations * episode_steps
+    if cfg.budget == "low_level_steps":
+        es_steps *= cfg.budget_pop_size * e.rollouts
+    return cfg.ppo.total_steps * cfg.control.G + es_steps
+
+
+def rho_steps(cfg, G: int, episode_steps: int) -> int:
+    """rho steps a PPO-trained run gets: ppo.total_steps, or under a J.3 budget the matched EvoControl run's
+    low-level steps over this method's `G` low-level steps per rho step (rounded down)."""
+    if cfg.budget == "rho_steps":
+        return cfg.ppo.total_steps
+    return budget_env_steps(cfg, episode_steps) // G
 
 
 def first(x):
