@@ -130,7 +130,7 @@ def status_every(flag: float | None, environ=os.environ) -> float:
 
 def executor_for(cfg, args):
     """In-process when asked, or for the PPO-only methods (no population to farm out); else the Ray service."""
-    if getattr(args, "in_process", False) or cfg.method != "evocontrol":
+    if getattr(args, "in_process", False) or (cfg.method != "evocontrol" and cfg.high_level == "ppo"):
         from evoctl.runtime.units import units_for
         from evoctl.training.executor import InProcessExecutor
 

@@ -10,6 +10,11 @@ One run is K sections (evoctl.learn.schedule). Section k:
   3. `end_section`: beta_NN takes the parameters `es.pick` names (`best`: the best member of this section's
      generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to the next section's.
 
+With `high_level: pgpe` (appendix J.8) the PPO phase is a high-level ES phase instead: `rho_es_inputs`,
+`rho_chunk_fitness` and `rho_tell` are the same three steps for a population of rho's actor (evoctl.learn.rho_pgpe),
+with beta frozen; rho acts with the PGPE centre (PPO's state keeps it as its parameters, so everything that reads
+rho reads it there). The ES phase of beta_NN is unchanged.
+
 The final controller is the one Algorithm 2 line 21 builds in the last section: beta_NN with that section's alpha
 (1/K under linear annealing, 0 under none), `final_beta`; or, as the algorithm's last line anneals it, alpha = 0.
 
@@ -28,7 +33,7 @@ from flax import struct
 
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
-from evoctl.learn import pgpe, ppo
+from evoctl.learn import pgpe, ppo, rho_pgpe
 from evoctl.learn.schedule import DONE, ES_PHASE, PPO_PHASE, Schedule
 
 _EPISODE_SALT = 0x7FFFFFFF  # fold-in index for episode keys, far above any member's noise index
@@ -46,6 +51,7 @@ class EvoState:
     ppo: ppo.PPOState
     pgpe: pgpe.PGPEState
     run_key: jax.Array  # uint32[2]
+    rho_pgpe: pgpe.PGPEState | None = None  # rho's PGPE (high_level: pgpe); None (no leaves) with PPO
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,14 +61,20 @@ class EvoControl:
     schedule: Schedule
     ppo: ppo.PPO
     pgpe_cfg: pgpe.PGPEConfig
+    rho_pgpe_cfg: pgpe.PGPEConfig | None = None  # high_level: pgpe
 
     @classmethod
     def from_config(cls, cfg, bilevel: BiLevel | None = None) -> "EvoControl":
         """Builds the env and its controller (for a Brax env, seconds): evoctl.runtime.units_for keeps one per
         config in a process."""
         bl = build_bilevel(cfg) if bilevel is None else bilevel
+        rho_cfg = pgpe.PGPEConfig.from_es(cfg.rho_es) if cfg.high_level == "pgpe" else None
         return cls(cfg, bl, Schedule.from_config(cfg, bl.G, bl.episode_steps), ppo.PPO(cfg.ppo, HighLevelEnv(bl)),
-                   pgpe.PGPEConfig.from_es(cfg.es))
+                   pgpe.PGPEConfig.from_es(cfg.es), rho_cfg)
+
+    @property
+    def rho_by_pgpe(self) -> bool:
+        return self.rho_pgpe_cfg is not None
 
     @property
     def num_params(self) -> int:
@@ -82,6 +94,10 @@ class EvoControl:
         else:
             flat = jnp.zeros((0,), jnp.float32)
         phase = PPO_PHASE if self.schedule.updates_per_section > 0 else DONE
+        ppo_state, rho_state = self.ppo.init(jax.random.fold_in(run_key, 1)), None
+        if self.rho_by_pgpe:
+            ppo_state = ppo_state.replace(obs_norm=rho_pgpe.identity_normalizer(self.ppo.env.observation_size))
+            rho_state = pgpe.init(rho_pgpe.actor_flat(ppo_state.params), self.rho_pgpe_cfg)
         return EvoState(
             section=jnp.zeros((), jnp.int32),
             phase=jnp.asarray(phase, jnp.int32),
@@ -90,9 +106,10 @@ class EvoControl:
             beta_flat=flat,
             section_best=flat,
             section_best_fitness=jnp.asarray(-jnp.inf, jnp.float32),
-            ppo=self.ppo.init(jax.random.fold_in(run_key, 1)),
+            ppo=ppo_state,
             pgpe=pgpe.init(flat, self.pgpe_cfg),
             run_key=run_key,
+            rho_pgpe=rho_state,
         )
 
     def ppo_episode_starts(self, state: EvoState) -> tuple:
@@ -153,6 +170,37 @@ class EvoControl:
             section_best_fitness=jnp.where(better, safe[i], state.section_best_fitness),
         )
         return state, metrics
+
+    # --- rho by PGPE (high_level: pgpe) ------------------------------------------------------------------------
+    @property
+    def rho_chunk_size(self) -> int:
+        return min(self.cfg.rho_es.chunk, self.cfg.rho_es.pop_size)
+
+    def rho_generation_key(self, state: EvoState) -> jax.Array:
+        return pgpe.generation_key(jax.random.fold_in(state.run_key, 4), state.section, state.step)
+
+    def rho_es_inputs(self, state: EvoState) -> dict:
+        """Everything needed to score any rho member of this generation (`rho_chunk_fitness`'s arguments but the
+        indices)."""
+        return {
+            "center": state.rho_pgpe.center,
+            "std": state.rho_pgpe.std,
+            "gen_key": self.rho_generation_key(state),
+            "rho_params": self.ppo.policy_params(state.ppo),
+            "beta_flat": state.beta_flat,
+            "alpha": state.alpha,
+        }
+
+    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha) -> jax.Array:
+        keys = jax.random.split(jax.random.fold_in(gen_key, _EPISODE_SALT), self.cfg.rho_es.rollouts)
+        return rho_pgpe.chunk_fitness(self.bilevel, self.ppo.policy(deterministic=True), self.rho_pgpe_cfg, center,
+                                      std, gen_key, indices, rho_params, BetaParams(beta_flat, alpha), keys)
+
+    def rho_tell(self, state: EvoState, fitness: jax.Array):
+        """PGPE's update of rho from the generation's fitness (pop_size,); rho then acts with the new centre."""
+        new_pgpe, metrics = pgpe.tell(state.rho_pgpe, self.rho_generation_key(state), fitness, self.rho_pgpe_cfg)
+        params = rho_pgpe.with_actor(state.ppo.params, new_pgpe.center)
+        return state.replace(rho_pgpe=new_pgpe, ppo=state.ppo.replace(params=params), step=state.step + 1), metrics
 
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         """beta_NN takes the section's pick (when it evolved), then the next section starts (or the run is done).

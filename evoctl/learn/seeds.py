@@ -44,6 +44,17 @@ class SeedBatch:
     def tell(self, state: EvoState, fitness: jax.Array):
         return jax.vmap(self.ec.tell)(state, fitness)
 
+    def rho_es_inputs(self, state: EvoState) -> dict:
+        return jax.vmap(self.ec.rho_es_inputs)(state)
+
+    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha) -> jax.Array:
+        """(seeds, len(indices)), as `chunk_fitness`."""
+        return jax.vmap(self.ec.rho_chunk_fitness, in_axes=(0, 0, 0, None, 0, 0, 0))(center, std, gen_key, indices,
+                                                                                     rho_params, beta_flat, alpha)
+
+    def rho_tell(self, state: EvoState, fitness: jax.Array):
+        return jax.vmap(self.ec.rho_tell)(state, fitness)
+
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         return jax.vmap(lambda s: self.ec.end_section(s, evolved, done))(state)
 

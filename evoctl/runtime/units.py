@@ -6,6 +6,10 @@ the program cache (evoctl.runtime.programs) and can compile in a background thre
 (evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
 handling many generations, evaluation and the tests all reuse what was compiled once.
 
+Two populations can be scored: beta_NN's (`BETA`, EvoControl's ES phase) and, with `high_level: pgpe`, rho's
+(`RHO`, appendix J.8). Each has its inputs, its chunk unit and its tell; `slice_fitness` and `population_fitness`
+take the population's name, so an executor farms either out the same way.
+
 A config with `seeds` gets the units of all its seeds at once (evoctl.learn.seeds.SeedBatch): every state, input
 and output then has a leading seed axis, and a fitness is (seeds, members).
 """
@@ -25,6 +29,21 @@ from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.learn.seeds import SeedBatch
 from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
 
+BETA, RHO = "beta", "rho"  # the populations: beta_NN's (EvoControl's ES phase), rho's (high_level: pgpe)
+# A chunk unit's arguments after the member indices, by population (`es_inputs` keys).
+_CHUNK_ARGS = {BETA: ("rho_params", "alpha"), RHO: ("rho_params", "beta_flat", "alpha")}
+
+
+def population_size(cfg, population: str = BETA) -> tuple[int, int]:
+    """(pop_size, members per chunk) of `population` under `cfg`."""
+    es = cfg.rho_es if population == RHO else cfg.es
+    return es.pop_size, min(es.chunk, es.pop_size)
+
+
+def populations(cfg) -> tuple[str, ...]:
+    """The populations a run of `cfg` scores."""
+    return ((RHO,) if cfg.high_level == "pgpe" else ()) + ((BETA,) if cfg.method == "evocontrol" else ())
+
 
 class Units:
     def __init__(self, ec: EvoControl):
@@ -41,13 +60,26 @@ class Units:
         self.start_es = jax.jit(algo.start_es)
         self.end_section = jax.jit(algo.end_section, static_argnums=(1, 2))
         self.generation_inputs = jax.jit(algo.es_inputs)  # on the device
+        self._chunk_units = {BETA: self.evaluate_chunk}
+        self._inputs = {BETA: self.generation_inputs}
+        if ec.rho_by_pgpe:
+            self.evaluate_rho_chunk = self._unit("evaluate_rho_chunk", algo.rho_chunk_fitness)
+            self.rho_tell = self._unit("rho_tell", algo.rho_tell)
+            self._chunk_units[RHO] = self.evaluate_rho_chunk
+            self._inputs[RHO] = jax.jit(algo.rho_es_inputs)
         self._background: list = []
+
+    def fitness_shape_of(self, population: str = BETA) -> tuple[int, ...]:
+        """A generation's fitness: (pop_size,), or (seeds, pop_size)."""
+        pop = population_size(self.ec.cfg, population)[0]
+        return (pop,) if self.seeds is None else (len(self.seeds), pop)
 
     @property
     def fitness_shape(self) -> tuple[int, ...]:
-        """A generation's fitness: (pop_size,), or (seeds, pop_size)."""
-        pop = self.ec.cfg.es.pop_size
-        return (pop,) if self.seeds is None else (len(self.seeds), pop)
+        return self.fitness_shape_of(BETA)
+
+    def chunk_size(self, population: str = BETA) -> int:
+        return population_size(self.ec.cfg, population)[1]
 
     def _unit(self, name: str, fn) -> BackgroundCompiled:
         """A compiled unit whose lowered program is cached on disk under its name and this config."""
@@ -79,18 +111,19 @@ class Units:
         if init:
             started.append(self.init.compile_in_background(lambda: ()))
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
-        if ppo and schedule.updates_per_section > 0:
+        if ppo and schedule.updates_per_section > 0 and not self.ec.rho_by_pgpe:
             started.extend(self.ppo_update.compile_in_background(lambda: (state(),)))
-        if schedule.evocontrol and schedule.generations > 0:
+        tells = {BETA: self.tell, RHO: getattr(self, "rho_tell", None)}
+        for population in populations(self.ec.cfg):
             if evaluate:
-                def chunk_args():
-                    x = jax.eval_shape(self.generation_inputs, state())
-                    indices = jax.ShapeDtypeStruct((self.ec.chunk_size,), jnp.int32)
-                    return x["center"], x["std"], x["gen_key"], indices, x["rho_params"], x["alpha"]
+                def chunk_args(population=population):
+                    x = jax.eval_shape(self._inputs[population], state())
+                    indices = jax.ShapeDtypeStruct((self.chunk_size(population),), jnp.int32)
+                    return (x["center"], x["std"], x["gen_key"], indices, *(x[k] for k in _CHUNK_ARGS[population]))
 
-                started.append(self.evaluate_chunk.compile_in_background(chunk_args))
-            fitness = jax.ShapeDtypeStruct(self.fitness_shape, jnp.float32)
-            started.append(self.tell.compile_in_background(lambda: (state(), fitness)))
+                started.append(self._chunk_units[population].compile_in_background(chunk_args))
+            fitness = jax.ShapeDtypeStruct(self.fitness_shape_of(population), jnp.float32)
+            started.append(tells[population].compile_in_background(lambda fitness=fitness: (state(), fitness)))
 
     def wait_for_compiles(self) -> None:
         """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
@@ -100,32 +133,37 @@ class Units:
             future.exception()
 
     # --- population fitness -------------------------------------------------------------------------------------
-    def es_inputs(self, state: EvoState) -> dict:
-        """This generation's `EvoControl.es_inputs` on the host (numpy: cheap to ship to workers)."""
-        return jax.device_get(self.generation_inputs(state))
+    def device_inputs(self, state: EvoState, population: str = BETA) -> dict:
+        """This generation's inputs of `population` (`EvoControl.es_inputs` or `rho_es_inputs`), on the device."""
+        return self._inputs[population](state)
 
-    def slice_fitness(self, inputs: dict, start: int, count: int) -> np.ndarray:
+    def es_inputs(self, state: EvoState, population: str = BETA) -> dict:
+        """This generation's inputs of `population` on the host (numpy: cheap to ship to workers)."""
+        return jax.device_get(self.device_inputs(state, population))
+
+    def slice_fitness(self, inputs: dict, start: int, count: int, population: str = BETA) -> np.ndarray:
         """Fitness of members [start, start + count) (of every seed), on the host. Members go through in fixed-size
         chunks (the last one padded) so a member's arithmetic never depends on which slice it came in: results are
         bitwise the same however the population is split."""
-        chunks = jax.device_get(self._chunk_fitness(inputs, start, count))  # one read for all the chunks
-        return np.concatenate(chunks, axis=-1) if chunks else np.zeros(self.fitness_shape[:-1] + (0,), np.float32)
+        chunks = jax.device_get(self._chunk_fitness(inputs, start, count, population))  # one read for all chunks
+        if chunks:
+            return np.concatenate(chunks, axis=-1)
+        return np.zeros(self.fitness_shape_of(population)[:-1] + (0,), np.float32)
 
-    def population_fitness(self, inputs: dict) -> jax.Array:
+    def population_fitness(self, inputs: dict, population: str = BETA) -> jax.Array:
         """The whole generation's fitness, left on the device."""
-        chunks = self._chunk_fitness(inputs, 0, self.ec.cfg.es.pop_size)
+        chunks = self._chunk_fitness(inputs, 0, population_size(self.ec.cfg, population)[0], population)
         return chunks[0] if len(chunks) == 1 else jnp.concatenate(chunks, axis=-1)
 
-    def _chunk_fitness(self, inputs: dict, start: int, count: int) -> list[jax.Array]:
-        chunk = self.ec.chunk_size
+    def _chunk_fitness(self, inputs: dict, start: int, count: int, population: str) -> list[jax.Array]:
+        chunk, unit = self.chunk_size(population), self._chunk_units[population]
+        rest = [inputs[k] for k in _CHUNK_ARGS[population]]
         out = []
         for lo in range(start, start + count, chunk):
             n = min(chunk, start + count - lo)
             idx = np.arange(lo, lo + chunk, dtype=np.int32)
             idx[n:] = lo  # padding: recompute a real member, then drop it
-            fit = self.evaluate_chunk(
-                inputs["center"], inputs["std"], inputs["gen_key"], idx, inputs["rho_params"], inputs["alpha"]
-            )
+            fit = unit(inputs["center"], inputs["std"], inputs["gen_key"], idx, *rest)
             out.append(fit if n == chunk else fit[..., :n])
         return out
 

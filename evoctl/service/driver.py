@@ -24,7 +24,7 @@ import ray
 import ray._private.ray_constants as ray_constants
 from ray._raylet import AuthenticationTokenLoader
 
-from evoctl.runtime.units import units_for
+from evoctl.runtime.units import BETA, units_for
 from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
@@ -138,10 +138,11 @@ class RayExecutor:
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
         pool = ESWorkerPool(cfg, workers)
+        learner = learner and cfg.high_level == "ppo"  # a PGPE-trained rho has no PPO update to run
         return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray)
 
-    def evaluate(self, state):
-        return self.pool.evaluate(self.units.es_inputs(state))
+    def evaluate(self, state, population: str = BETA):
+        return self.pool.evaluate(self.units.es_inputs(state, population), population)
 
     def ppo_update(self, state):
         return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)

@@ -21,7 +21,7 @@ import numpy as np
 import ray
 
 from evoctl.runtime.environment import actor_env
-from evoctl.runtime.units import units_for
+from evoctl.runtime.units import BETA, population_size, populations, units_for
 from evoctl.service.errors import ServiceError
 
 SMALL_CLUSTER_CPUS = 4  # at most this many CPUs in all: leave one to the driver and the learner
@@ -105,15 +105,17 @@ class ESWorker:
         # Compile now with inputs of the right shapes (the values do not matter): a worker that answers `info` is
         # ready to evaluate at full speed.
         zeros = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), self.units.state_shapes())
-        self.units.slice_fitness(self.units.es_inputs(zeros), 0, self.units.ec.chunk_size)
+        for population in populations(cfg):
+            inputs = self.units.es_inputs(zeros, population)
+            self.units.slice_fitness(inputs, 0, self.units.chunk_size(population), population)
         self.ready_unix = time.time()
 
     def info(self) -> dict:
         return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id(),
                 "started_unix": self.started_unix, "ready_unix": self.ready_unix}
 
-    def evaluate(self, inputs: dict, start: int, count: int) -> np.ndarray:
-        return self.units.slice_fitness(inputs, start, count)
+    def evaluate(self, inputs: dict, start: int, count: int, population: str = BETA) -> np.ndarray:
+        return self.units.slice_fitness(inputs, start, count, population)
 
 
 # --- the pool ---------------------------------------------------------------------------------------------------
@@ -140,8 +142,6 @@ class ESWorkerPool:
 
     def __init__(self, cfg, workers=None, num_gpus: float | None = None):
         self.cfg = cfg
-        self.pop_size, self.chunk = cfg.es.pop_size, cfg.es.chunk
-        self.fitness_shape = (self.pop_size,) if cfg.seeds is None else (len(cfg.seeds), self.pop_size)
         self.setting = cfg.service.workers if workers is None else workers
         self.worker_timeout_s = cfg.service.worker_timeout_s
         self.no_worker_timeout_s = cfg.service.no_worker_timeout_s
@@ -235,15 +235,17 @@ class ESWorkerPool:
             )
 
     # --- one generation -----------------------------------------------------------------------------------------
-    def evaluate(self, inputs: dict) -> np.ndarray:
+    def evaluate(self, inputs: dict, population: str = BETA) -> np.ndarray:
+        """Fitness of the generation whose `inputs` (`Units.es_inputs`) are given, of `population`."""
         t0, lost_before = time.monotonic(), self.lost
         self._grow()
         self._poll()
         if not self._ready():
             self._need_a_worker()
         ref = ray.put(inputs)  # once: every task reads this same object
-        slices = [_Slice(*s) for s in plan_slices(self.pop_size, self.chunk, len(self._ready()))]
-        fitness, tasks, used = self._farm(ref, slices)
+        pop_size, chunk = population_size(self.cfg, population)
+        slices = [_Slice(*s) for s in plan_slices(pop_size, chunk, len(self._ready()))]
+        fitness, tasks, used = self._farm(ref, slices, population)
         self._grow()  # replacements start compiling while the driver updates
         self._metrics = {
             "workers": used,
@@ -256,10 +258,11 @@ class ESWorkerPool:
         }
         return fitness
 
-    def _farm(self, ref: ray.ObjectRef, slices: list[_Slice]) -> tuple[np.ndarray, int, int]:
+    def _farm(self, ref: ray.ObjectRef, slices: list[_Slice], population: str) -> tuple[np.ndarray, int, int]:
         """Hand out the slices to ready workers, one at a time each, until every member has its fitness; a slice
         whose worker dies or hangs goes back in the queue. Returns (fitness, tasks submitted, workers that answered)."""
-        fitness = np.empty(self.fitness_shape, np.float32)
+        pop_size = population_size(self.cfg, population)[0]
+        fitness = np.empty((pop_size,) if self.cfg.seeds is None else (len(self.cfg.seeds), pop_size), np.float32)
         todo = deque(slices)
         running: dict[ray.ObjectRef, tuple[_Worker, _Slice, float]] = {}  # task -> (worker, slice, deadline)
         tasks, answered = 0, set()
@@ -276,7 +279,7 @@ class ESWorkerPool:
             for w in self._ready():
                 if todo and w not in busy:
                     s = todo.popleft()
-                    task = w.actor.evaluate.remote(ref, s.start, s.count)
+                    task = w.actor.evaluate.remote(ref, s.start, s.count, population)
                     running[task] = (w, s, time.monotonic() + self.worker_timeout_s)
                     tasks += 1
             if not running:  # work left and no ready worker to take it

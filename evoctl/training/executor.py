@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from evoctl.learn.evocontrol import EvoState
-from evoctl.runtime.units import Units
+from evoctl.runtime.units import BETA, Units
 
 PPO_UNIT, EVALUATE_UNIT = "ppo", "evaluate"
 
@@ -20,8 +20,9 @@ class Executor(Protocol):
     # The units this executor runs in the loop's own process (compiled there, in the background, at the start).
     local_units: frozenset[str]
 
-    def evaluate(self, state: EvoState) -> jax.Array | np.ndarray:
-        """Fitness of the generation `state` is at: (pop_size,), or (seeds, pop_size) for a group of seeds."""
+    def evaluate(self, state: EvoState, population: str = BETA) -> jax.Array | np.ndarray:
+        """Fitness of the generation `state` is at of `population` (evoctl.runtime.units: beta_NN's, or rho's with
+        high_level: pgpe): (pop_size,), or (seeds, pop_size) for a group of seeds."""
 
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         """`state` after one PPO update, and the update's metrics."""
@@ -41,8 +42,8 @@ class InProcessExecutor:
     def __init__(self, units: Units):
         self.units = units
 
-    def evaluate(self, state: EvoState) -> jax.Array:
-        return self.units.population_fitness(self.units.generation_inputs(state))
+    def evaluate(self, state: EvoState, population: str = BETA) -> jax.Array:
+        return self.units.population_fitness(self.units.device_inputs(state, population), population)
 
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         return self.units.ppo_update(state)

@@ -1,7 +1,7 @@
 """Stepping Algorithm 2's state machine: which unit runs next, decided on the host from the state's counters.
 
-Each `advance` runs one unit: a PPO update, an ES generation (fitness from the executor, then PGPE's tell), a phase
-change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
+Each `advance` runs one unit: a PPO update (or, with `high_level: pgpe`, a generation of rho's PGPE), an ES
+generation of beta_NN (fitness from the executor, then PGPE's tell), a phase change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
 run is stopped and resumed between two of them, the states are the same bits.
 """
 
@@ -14,8 +14,12 @@ import jax.numpy as jnp
 
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import DONE, PPO_PHASE, first
-from evoctl.runtime.units import Units
+from evoctl.runtime.units import RHO, Units
 from evoctl.training.executor import Executor, InProcessExecutor
+
+
+# The kinds of unit whose metrics a run logs (a table each): PPO updates, rho's and beta_NN's generations, sections.
+LOGGED_KINDS = ("ppo", "rho_es", "es", "section")
 
 
 def counters(state: EvoState) -> tuple[int, int, int]:
@@ -26,7 +30,8 @@ def counters(state: EvoState) -> tuple[int, int, int]:
 
 
 def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, int, int] | None = None):
-    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "es", "phase", "section", "done".
+    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "rho_es", "es", "phase", "section",
+    "done".
     `at`: the state's (section, phase, step) where the caller has them already (a device read fewer)."""
     schedule = units.ec.schedule
     section, phase, step = counters(state) if at is None else at
@@ -34,6 +39,10 @@ def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, in
         return state, "done", {}
     if phase == PPO_PHASE:
         if step < schedule.updates_per_section:
+            if units.ec.rho_by_pgpe:
+                fitness = executor.evaluate(state, RHO)
+                state, metrics = units.rho_tell(state, jnp.asarray(fitness, jnp.float32))
+                return state, "rho_es", metrics
             state, metrics = executor.ppo_update(state)
             return state, "ppo", metrics
         return units.start_es(state), "phase", {}

@@ -33,7 +33,7 @@ from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, re
 from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
 from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
-from evoctl.training.machine import advance
+from evoctl.training.machine import LOGGED_KINDS, advance
 from evoctl.training.stop import Interrupted
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ def logged_values(values: dict, info: dict, extra: dict, wall_time: float) -> di
 
 def metrics_logger(run_dir: Path, units_done: int) -> MetricsLogger:
     """A run directory's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
-    return MetricsLogger(run_dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+    return MetricsLogger(run_dir, truncate_after={kind: units_done for kind in LOGGED_KINDS})
 
 
 class Run:
@@ -144,7 +144,7 @@ class Run:
         """`info`: the state's progress, read once per unit."""
         if info["phase"] == PHASE_NAMES[DONE] or kind in ("section", "phase"):
             return True
-        if kind == "es":
+        if kind in ("es", "rho_es"):
             return self.cfg.checkpoint.every == "generation"
         if kind == "ppo":
             return info["step"] % self.cfg.checkpoint.ppo_every == 0
@@ -157,7 +157,7 @@ class Run:
     def _record(self, logger, kind: str, info: dict, host_metrics: dict, extra: dict, wall_time: float) -> dict:
         """Log a unit's metrics (PPO updates, generations and section ends); returns them as plain floats."""
         values = scalars(host_metrics)
-        if kind in ("ppo", "es", "section"):
+        if kind in LOGGED_KINDS:
             logger.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
         return values
 
@@ -236,7 +236,7 @@ class Run:
                 host_metrics = dict(host_metrics)
                 if kind == "ppo":
                     self._check_finite(host_metrics, at)
-                extra = executor.metrics() if kind == "es" else {}
+                extra = executor.metrics() if kind in ("es", "rho_es") else {}
                 values = self._record(metrics, kind, info, host_metrics, extra, wall())
                 if self._should_checkpoint(info, kind):
                     self.save_in_background(state, wall())
