@@ -1,0 +1,117 @@
+"""rho trained by PGPE instead of PPO (appendix J.8, `high_level: pgpe`): the search space is rho's actor, a
+member's fitness is a pure function of the generation's inputs and its index (so the population can be split
+anywhere), the parameters change and rho acts with the PGPE centre, and a run checkpointed mid-phase resumes to the
+bits of the run that never stopped. One tiny config (a fixed PD position controller, 2 sections x 2 generations of
+8 members) compiled once for the module."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from bits import assert_same_bits
+
+from evoctl import cli
+from evoctl.config import load_config
+from evoctl.io.metrics import read_metrics
+from evoctl.learn import rho_pgpe
+from evoctl.learn.rho_pgpe import ACTOR
+from evoctl.runtime.units import RHO, units_for
+from evoctl.training import Run, run_to_end
+from evoctl.training.stop import Interrupted
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "ablations" / "tiny-rho_pgpe.yaml"
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(TINY)
+
+
+@pytest.fixture(scope="module")
+def units(cfg):
+    return units_for(cfg)
+
+
+@pytest.fixture(scope="module")
+def reference(units):
+    """The uninterrupted run: (initial state, final state, every unit's (kind, metrics))."""
+    seen = []
+    final = run_to_end(units, on_unit=lambda s, kind, m: seen.append((kind, jax.device_get(m))))
+    return units.init(), final, seen
+
+
+def test_the_search_space_is_the_actor_and_nothing_else(reference):
+    params = reference[0].ppo.params
+    flat = rho_pgpe.actor_flat(params)
+    assert flat.shape == (sum(x.size for name in ACTOR for x in jax.tree_util.tree_leaves(params["params"][name])),)
+    moved = rho_pgpe.with_actor(params, flat + 1.0)
+    assert np.array_equal(rho_pgpe.actor_flat(moved), flat + 1.0)
+    for name, layer in params["params"].items():  # the critic and log_std are kept; every actor layer moved
+        same = all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(layer),
+                                                        jax.tree_util.tree_leaves(moved["params"][name])))
+        assert same == (name not in ACTOR), name
+
+
+def test_rho_is_trained_by_pgpe_and_acts_with_the_centre(cfg, reference):
+    init, final, seen = reference
+    generations = cfg.es.sections * cfg.rho_es.generations
+    assert [kind for kind, _ in seen] == ["rho_es", "rho_es", "phase", "section"] * cfg.es.sections
+    assert int(final.rho_pgpe.generation) == generations
+    fitness = [m for kind, m in seen if kind == "rho_es"]
+    assert all(np.isfinite(m["fitness_mean"]) and m["fitness_max"] > m["fitness_min"] for m in fitness)
+    # rho's actor is the PGPE centre, which moved; the rest of the network is as initialised.
+    assert np.array_equal(rho_pgpe.actor_flat(final.ppo.params), final.rho_pgpe.center)
+    assert not np.allclose(final.rho_pgpe.center, init.rho_pgpe.center)
+    assert np.array_equal(final.ppo.params["params"]["Dense_3"]["kernel"], init.ppo.params["params"]["Dense_3"]["kernel"])
+    # Raw observations: the normaliser is the identity, and no PPO update ran.
+    assert np.all(final.ppo.obs_norm.mean == 0) and np.all(final.ppo.obs_norm.var == 1)
+    assert int(final.ppo.update_step) == 0
+
+
+def test_rho_fitness_is_the_same_however_the_population_is_split(cfg, units, reference):
+    inputs = units.es_inputs(reference[0], RHO)
+    P = cfg.rho_es.pop_size
+    whole = units.slice_fitness(inputs, 0, P, RHO)
+    parts = np.concatenate([units.slice_fitness(inputs, 0, 3, RHO), units.slice_fitness(inputs, 3, 4, RHO),
+                            units.slice_fitness(inputs, 7, 1, RHO)])
+    assert whole.shape == (P,) and np.ptp(whole) > 0
+    assert np.array_equal(whole, parts)
+    first = reference[2][0][1]  # the first generation's metrics: the in-process population's fitness
+    assert (first["fitness_max"], first["fitness_min"]) == (whole.max(), whole.min())
+
+
+def test_a_run_stopped_mid_phase_resumes_bitwise(cfg, reference, tmp_path):
+    run_dir = tmp_path / "run"
+    asked = []
+
+    def stop_after_one_unit():  # asked before the initial state, then before each unit
+        asked.append(1)
+        return signal.SIGTERM if len(asked) == 3 else None
+
+    with pytest.raises(Interrupted):
+        Run.create(run_dir, cfg).train(should_stop=stop_after_one_unit)
+    run, state, warnings = Run.open(run_dir)
+    assert state is not None and not warnings
+    assert run.progress(state)["units_done"] == 1 and int(state.rho_pgpe.generation) == 1  # inside rho's phase
+    final = run.train(state)
+    assert_same_bits(reference[1], final)
+    _, opened, _ = Run.open(run_dir)
+    assert_same_bits(reference[1], opened)  # the last checkpoint holds rho's PGPE state too
+    logged = {r["step"] for r in read_metrics(run_dir, kind="rho_es", name="fitness_mean")}
+    assert logged == {1, 2, 3, 4}, "each of rho's generations logged once, also across the resume"
+
+
+def test_a_pgpe_trained_baseline_goes_to_the_ray_service(cfg, monkeypatch):
+    """A fixed-controller baseline has a population to farm out once rho is PGPE's (a PPO one runs in-process)."""
+    started = []
+    from evoctl.service import driver
+
+    monkeypatch.setattr(driver.RayExecutor, "start", classmethod(lambda c, cfg, **kw: started.append(cfg) or "ray"))
+    args = type("Args", (), {})()
+    assert cli.executor_for(cfg, args) == "ray" and started == [cfg]
+    ppo = cfg.model_copy(update={"high_level": "ppo"})
+    assert cli.executor_for(ppo, args) != "ray"
