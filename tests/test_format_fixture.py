@@ -29,7 +29,11 @@ EXPECTED = json.loads((FIXTURE / "expected.json").read_text())
 CKPT = FIXTURE / EXPECTED["checkpoint"]
 # Keys of today's config that the fixture's config lacks, each added after it was written with a default that
 # keeps what the fixture's run did (else add a migration to config.MIGRATIONS that writes the old value).
-ADDED_SINCE_FIXTURE: set[str] = set()
+# Keys added since, each with a default that keeps what the fixture's run did: high_level ppo, budget rho_steps
+# (budget_pop_size unused), and rho_es read only with high_level: pgpe.
+ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size"} | {
+    f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",
+                            "chunk")}
 
 
 def run_dir_of(tmp_path: Path, ckpt: Path = CKPT) -> Path:
