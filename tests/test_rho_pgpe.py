@@ -115,3 +115,20 @@ def test_a_pgpe_trained_baseline_goes_to_the_ray_service(cfg, monkeypatch):
     assert cli.executor_for(cfg, args) == "ray" and started == [cfg]
     ppo = cfg.model_copy(update={"high_level": "ppo"})
     assert cli.executor_for(ppo, args) != "ray"
+
+
+@pytest.mark.slow
+def test_inside_evocontrol_each_section_evolves_rho_then_beta_nn():
+    """EvoControl with a PGPE-trained rho (Table 27): each section evolves rho with beta frozen, then (alpha < 1)
+    beta_NN with rho acting with its centre; the low level's ES is EvoControl's own. Slow: two more compiles (rho's
+    chunk with beta_NN in the loop, and beta_NN's); the fast tests above cover rho's PGPE over a fixed controller."""
+    cfg = load_config(TINY, ["method=evocontrol", "es.generations=1", "es.pop_size=4", "es.rollouts=1", "es.chunk=4",
+                             "es.hidden=8"])
+    units = units_for(cfg)
+    seen = []
+    final = run_to_end(units, on_unit=lambda s, kind, m: seen.append(kind))
+    assert seen == ["rho_es", "rho_es", "phase", "section", "rho_es", "rho_es", "phase", "es", "section"]
+    init = units.init()
+    assert not np.array_equal(final.beta_flat, init.beta_flat), "beta_NN evolved in section 1 (alpha = 0.5)"
+    assert np.array_equal(rho_pgpe.actor_flat(final.ppo.params), final.rho_pgpe.center)
+    assert int(final.rho_pgpe.generation) == 4 and int(final.pgpe.generation) == 1
