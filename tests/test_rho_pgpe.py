@@ -132,3 +132,26 @@ def test_inside_evocontrol_each_section_evolves_rho_then_beta_nn():
     assert not np.array_equal(final.beta_flat, init.beta_flat), "beta_NN evolved in section 1 (alpha = 0.5)"
     assert np.array_equal(rho_pgpe.actor_flat(final.ppo.params), final.rho_pgpe.center)
     assert int(final.rho_pgpe.generation) == 4 and int(final.pgpe.generation) == 1
+
+
+@pytest.mark.slow
+def test_ray_workers_split_rhos_population_to_the_in_process_bits(cfg, units, reference, tmp_path):
+    """rho's population farmed out to two ES workers (a local Ray): the same fitness bits as in-process, and a whole
+    run through the Ray executor ends at the in-process run's state. Slow: Ray and two workers' compiles."""
+    import ray
+
+    from evoctl.service.driver import RayExecutor
+    from evoctl.service.workers import ESWorkerPool
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    pool = ESWorkerPool(cfg, workers=2)
+    try:
+        assert pool.wait_ready(2, 300) == 2
+        inputs = units.es_inputs(reference[0], RHO)
+        assert np.array_equal(pool.evaluate(inputs, RHO), units.slice_fitness(inputs, 0, cfg.rho_es.pop_size, RHO))
+        assert pool.metrics()["workers"] == 2
+        final = Run.create(tmp_path / "ray", cfg).train(executor=RayExecutor(pool))
+        assert_same_bits(reference[1], final)
+    finally:
+        pool.close()
+        ray.shutdown()

@@ -60,23 +60,19 @@ class Units:
         self.start_es = jax.jit(algo.start_es)
         self.end_section = jax.jit(algo.end_section, static_argnums=(1, 2))
         self.generation_inputs = jax.jit(algo.es_inputs)  # on the device
-        self._chunk_units = {BETA: self.evaluate_chunk}
+        self._chunk_units, self._tells = {BETA: self.evaluate_chunk}, {BETA: self.tell}  # by population
         self._inputs = {BETA: self.generation_inputs}
         if ec.rho_by_pgpe:
             self.evaluate_rho_chunk = self._unit("evaluate_rho_chunk", algo.rho_chunk_fitness)
             self.rho_tell = self._unit("rho_tell", algo.rho_tell)
-            self._chunk_units[RHO] = self.evaluate_rho_chunk
+            self._chunk_units[RHO], self._tells[RHO] = self.evaluate_rho_chunk, self.rho_tell
             self._inputs[RHO] = jax.jit(algo.rho_es_inputs)
         self._background: list = []
 
-    def fitness_shape_of(self, population: str = BETA) -> tuple[int, ...]:
+    def fitness_shape(self, population: str = BETA) -> tuple[int, ...]:
         """A generation's fitness: (pop_size,), or (seeds, pop_size)."""
         pop = population_size(self.ec.cfg, population)[0]
         return (pop,) if self.seeds is None else (len(self.seeds), pop)
-
-    @property
-    def fitness_shape(self) -> tuple[int, ...]:
-        return self.fitness_shape_of(BETA)
 
     def chunk_size(self, population: str = BETA) -> int:
         return population_size(self.ec.cfg, population)[1]
@@ -113,7 +109,6 @@ class Units:
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
         if ppo and schedule.updates_per_section > 0 and not self.ec.rho_by_pgpe:
             started.extend(self.ppo_update.compile_in_background(lambda: (state(),)))
-        tells = {BETA: self.tell, RHO: getattr(self, "rho_tell", None)}
         for population in populations(self.ec.cfg):
             if evaluate:
                 def chunk_args(population=population):
@@ -122,8 +117,8 @@ class Units:
                     return (x["center"], x["std"], x["gen_key"], indices, *(x[k] for k in _CHUNK_ARGS[population]))
 
                 started.append(self._chunk_units[population].compile_in_background(chunk_args))
-            fitness = jax.ShapeDtypeStruct(self.fitness_shape_of(population), jnp.float32)
-            started.append(tells[population].compile_in_background(lambda fitness=fitness: (state(), fitness)))
+            fitness = jax.ShapeDtypeStruct(self.fitness_shape(population), jnp.float32)
+            started.append(self._tells[population].compile_in_background(lambda fitness=fitness: (state(), fitness)))
 
     def wait_for_compiles(self) -> None:
         """Let every background compile finish. A process must not exit while XLA compiles in a thread (it aborts),
@@ -148,7 +143,7 @@ class Units:
         chunks = jax.device_get(self._chunk_fitness(inputs, start, count, population))  # one read for all chunks
         if chunks:
             return np.concatenate(chunks, axis=-1)
-        return np.zeros(self.fitness_shape_of(population)[:-1] + (0,), np.float32)
+        return np.zeros(self.fitness_shape(population)[:-1] + (0,), np.float32)
 
     def population_fitness(self, inputs: dict, population: str = BETA) -> jax.Array:
         """The whole generation's fitness, left on the device."""
