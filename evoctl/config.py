@@ -13,10 +13,10 @@ import json
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 METHODS = (
     "evocontrol",
@@ -136,15 +136,29 @@ class PPOConfig(_Strict):
         return self
 
 
-class ESConfig(_Strict):
-    sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
-    generations: int = Field(8, gt=0, description="PGPE generations per section")
-    pop_size: int = Field(512, gt=0, description="PGPE population (antithetic pairs: even)")
-    rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
+def _even(v: int) -> int:
+    if v % 2:
+        raise ValueError("must be even (antithetic pairs)")
+    return v
+
+
+EvenPopulation = Annotated[int, AfterValidator(_even)]  # a PGPE population: antithetic pairs
+
+
+class PGPESearch(_Strict):
+    """PGPE's search settings (the paper's EvoJAX values), the same for beta_NN's ES (`es`) and rho's (`rho_es`)."""
+
     center_lr: float = Field(0.05, gt=0, description="Adam's learning rate for the search centre")
     std_lr: float = Field(0.1, ge=0, description="learning rate of the search std")
     init_std: float = Field(0.1, gt=0, description="the search std at the start")
     std_max_change: float = Field(0.2, ge=0, description="largest relative change of the std per generation")
+
+
+class ESConfig(PGPESearch):
+    sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
+    generations: int = Field(8, gt=0, description="PGPE generations per section")
+    pop_size: EvenPopulation = Field(512, gt=0, description="PGPE population (antithetic pairs: even)")
+    rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
     anneal: Literal["linear", "none"] = Field(
         "linear", description="alpha schedule: linear (alpha_k = 1 - k/K) or none (alpha = 0, the J.4 ablation)")
     pick: Literal["best", "center"] = Field(
@@ -152,13 +166,6 @@ class ESConfig(_Strict):
         "EvoJAX's best_params the paper used, or `best`, the best noisy member of the section's generations")
     hidden: int = Field(256, gt=0, description="width of beta_NN's 3 tanh layers")
     chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible); one call per generation on a GPU, smaller on CPU")
-
-    @field_validator("pop_size")
-    @classmethod
-    def _even(cls, v):
-        if v % 2:
-            raise ValueError("must be even (antithetic pairs)")
-        return v
 
 
 def workers_setting(value, field: str = "service.workers"):
@@ -171,24 +178,13 @@ def workers_setting(value, field: str = "service.workers"):
     return n
 
 
-class RhoESConfig(_Strict):
+class RhoESConfig(PGPESearch):
     """PGPE of the high-level policy rho (`high_level: pgpe`, appendix J.8): its sizes and search settings."""
 
     generations: int = Field(8, gt=0, description="rho's PGPE generations per section (with es.sections: K x this)")
-    pop_size: int = Field(256, gt=0, description="rho's PGPE population (antithetic pairs: even)")
+    pop_size: EvenPopulation = Field(256, gt=0, description="rho's PGPE population (antithetic pairs: even)")
     rollouts: int = Field(1, gt=0, description="episodes per member; fitness is their mean return")
-    center_lr: float = Field(0.05, gt=0, description="Adam's learning rate for the search centre")
-    std_lr: float = Field(0.1, ge=0, description="learning rate of the search std")
-    init_std: float = Field(0.1, gt=0, description="the search std at the start")
-    std_max_change: float = Field(0.2, ge=0, description="largest relative change of the std per generation")
     chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible)")
-
-    @field_validator("pop_size")
-    @classmethod
-    def _even(cls, v):
-        if v % 2:
-            raise ValueError("must be even (antithetic pairs)")
-        return v
 
 
 class ServiceConfig(_Strict):
