@@ -172,10 +172,6 @@ class EvoControl:
         return state, metrics
 
     # --- rho by PGPE (high_level: pgpe) ------------------------------------------------------------------------
-    @property
-    def rho_chunk_size(self) -> int:
-        return min(self.cfg.rho_es.chunk, self.cfg.rho_es.pop_size)
-
     def rho_generation_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 4), state.section, state.step)
 

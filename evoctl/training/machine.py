@@ -1,8 +1,9 @@
 """Stepping Algorithm 2's state machine: which unit runs next, decided on the host from the state's counters.
 
 Each `advance` runs one unit: a PPO update (or, with `high_level: pgpe`, a generation of rho's PGPE), an ES
-generation of beta_NN (fitness from the executor, then PGPE's tell), a phase change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
-run is stopped and resumed between two of them, the states are the same bits.
+generation of beta_NN (fitness from the executor, then PGPE's tell), a phase change or a section end. The units
+are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the run is stopped and resumed between
+two of them, the states are the same bits.
 """
 
 from __future__ import annotations
