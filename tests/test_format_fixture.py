@@ -29,7 +29,12 @@ EXPECTED = json.loads((FIXTURE / "expected.json").read_text())
 CKPT = FIXTURE / EXPECTED["checkpoint"]
 # Keys of today's config that the fixture's config lacks, each added after it was written with a default that
 # keeps what the fixture's run did (else add a migration to config.MIGRATIONS that writes the old value).
-ADDED_SINCE_FIXTURE: set[str] = {"eval.every", "eval.curve_episodes"}  # result-free: the learning curve
+# Keys added since, each with a default that keeps what the fixture's run did: high_level ppo, budget rho_steps
+# (budget_pop_size unused), rho_es read only with high_level: pgpe; eval.every and eval.curve_episodes are result-free
+# (the learning curve).
+ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes"} | {
+    f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",
+                            "chunk")}
 
 
 def run_dir_of(tmp_path: Path, ckpt: Path = CKPT) -> Path:
