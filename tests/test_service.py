@@ -191,10 +191,10 @@ def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch)
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setattr(driver, "_LOCAL_ENV_SAVED", None)
     assert driver.connect(cfg) is True
-    assert calls[-1] == {"dashboard_host": "127.0.0.1"}
+    assert calls[-1] == {"address": "local", "dashboard_host": "127.0.0.1"}  # its own Ray, never one already up
     assert os.environ["RAY_AUTH_MODE"] == "token" and len(os.environ["RAY_AUTH_TOKEN"]) == 64
     driver.connect(load_config(TINY, ["service.dashboard_host=0.0.0.0"]))
-    assert calls[-1] == {"dashboard_host": "0.0.0.0"}
+    assert calls[-1] == {"address": "local", "dashboard_host": "0.0.0.0"}
     nobody = f"127.0.0.1:{_free_port()}"
     monkeypatch.setenv("RAY_ADDRESS", nobody)
     with pytest.raises(ServiceError, match=f"cannot reach Ray at {nobody}"):  # fails fast, not after minutes
