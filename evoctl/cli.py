@@ -68,6 +68,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--eval-seed", type=int, default=None, help="seed of the evaluation episodes (default eval.seed)")
     e.add_argument("--final-alpha", choices=["section", "zero"], default=None,
                    help="the controller's alpha: the last section's, or 0 (beta_NN alone); default eval.final_alpha")
+    e.add_argument("--rho", choices=["trained", "random", "zero"], default="trained",
+                   help="the high-level action at every high-level step (appendix J.10, EvoControl runs): the trained "
+                        "rho's, uniformly random, or zero; the trained rho's return is printed beside it")
+    e.add_argument("--html", default=None, metavar="FILE",
+                   help="also write the first evaluation episode as an interactive replay (brax's HTML viewer)")
 
     rp = sub.add_parser("report", help="tables and plots over several runs")
     rp.add_argument("run_dirs", nargs="+")
@@ -301,26 +306,80 @@ def cmd_resume(args) -> int:
                                                                    locks, session))
 
 
-def cmd_eval(args) -> int:
-    from evoctl.eval.evaluate import evaluate_returns, summary
+def _open_evaluated(run_dir):
+    """A run at its newest valid checkpoint for evaluation (`rundir.OpenedRun`), saying which bad files were passed
+    over; a run with none is an error naming each file and why."""
+    from evoctl.rundir import open_run, unreadable
 
-    run, state = _open_run(args.run_dir)
-    if state is None:
-        raise UsageError(f"{run.dir}: no valid checkpoint to evaluate")
-    episodes = args.episodes or run.cfg.eval.episodes
-    if episodes <= 0:
+    opened = open_run(run_dir)
+    if opened.state is None:
+        raise UsageError(unreadable(opened.dir, list(opened.rejected)) if opened.rejected
+                         else f"{opened.dir}: no valid checkpoint to evaluate")
+    for w in opened.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return opened
+
+
+def cmd_eval(args) -> int:
+    """Evaluate (or read back from RUN_DIR/eval.json) the run's newest checkpoint under `--rho`, beside the trained
+    rho when that is another, and record what was evaluated in eval.json."""
+    import numpy as np
+
+    from evoctl.eval.cache import EvalCache, atomic_write_text
+    from evoctl.eval.evaluate import RHO_LABELS, rho_refusal, summary
+    from evoctl.learn.schedule import read_progress
+    from evoctl.rundir import read_config
+
+    if args.episodes is not None and args.episodes <= 0:
         raise UsageError("--episodes: must be positive")
-    seed = run.cfg.eval.seed if args.eval_seed is None else args.eval_seed
-    returns = evaluate_returns(run.ec, state, episodes, seed, final_alpha=args.final_alpha)
-    result = summary(run.ec, returns, args.final_alpha)
-    result["run_dir"] = str(run.dir)
-    result["progress"] = run.progress(state)
+    html = Path(args.html) if args.html is not None else None
+    if html is not None and (html.is_dir() or not html.parent.is_dir()):
+        raise UsageError(f"--html: {html}: " + ("a directory, not a file" if html.is_dir() else
+                                                f"no such directory {html.parent}"))
+    if args.rho != "trained":  # refused before the environment is built
+        if not Path(args.run_dir).is_dir():
+            raise UsageError(f"{args.run_dir}: no such run directory")
+        refusal = rho_refusal(read_config(Path(args.run_dir)), args.rho)
+        if refusal:
+            raise UsageError(refusal)
+    opened = _open_evaluated(args.run_dir)
+    ec, state, cfg, ckpt = opened.ec, opened.state, opened.cfg, opened.checkpoint.name
+    episodes = args.episodes or cfg.eval.episodes
+    seed = cfg.eval.seed if args.eval_seed is None else args.eval_seed
+    cache = EvalCache(opened.dir)
+    entry, cached = cache.returns(ec, state, ckpt, episodes, seed, args.rho, args.final_alpha)
+    result = summary(ec, np.asarray(entry["returns"], np.float64), args.final_alpha, args.rho)
+    result["run_dir"] = str(opened.dir)
+    result["checkpoint"] = ckpt
+    result["eval_seed"] = int(seed)
+    result["cached"] = cached
+    result["progress"] = read_progress(ec.schedule, state)[0]
+    if args.rho != "trained":
+        trained, _ = cache.returns(ec, state, ckpt, episodes, seed, "trained", args.final_alpha)
+        result["trained_rho"] = {"mean_return": trained["mean_return"], "ci95": trained["ci95"]}
+    if html is not None:
+        from evoctl.eval.replay import replay_html
+
+        tr = cache.trace(ec, state, ckpt, seed, args.rho, args.final_alpha)
+        atomic_write_text(html, replay_html(ec.bilevel.env, tr))
+        result["html"] = {"path": str(html), "frames": len(tr["qpos"]), "return": float(np.sum(tr["reward"]))}
+    note = cache.save()
+    if note:
+        print(f"warning: {note}", file=sys.stderr)
     if args.json:
         print(json.dumps(result))
-    else:
-        alpha = f" at alpha = {result['alpha']:g}" if run.cfg.method == "evocontrol" else ""
-        print(f"{result['env']} {result['method']} {result['variant'] or ''}{alpha}: mean return "
-              f"{result['mean_return']:.3f} +- {result['ci95']:.3f} (95% CI, {episodes} episodes)")
+        return 0
+    alpha = f" at alpha = {result['alpha']:g}" if cfg.method == "evocontrol" else ""
+    rho = "" if args.rho == "trained" else f", {RHO_LABELS[args.rho]}"
+    line = (f"{result['env']} {result['method']} {result['variant'] or ''}{alpha}{rho}: mean return "
+            f"{result['mean_return']:.3f} +- {result['ci95']:.3f} (95% CI, {episodes} episodes)")
+    if args.rho != "trained":
+        line += (f"; {RHO_LABELS['trained']}: {result['trained_rho']['mean_return']:.3f} +- "
+                 f"{result['trained_rho']['ci95']:.3f}")
+    print(line + (" (read back from eval.json)" if cached else ""))
+    if html is not None:
+        print(f"replay of evaluation episode 1 (return {result['html']['return']:.3f}, {result['html']['frames']} "
+              f"frames): {html}")
     return 0
 
 

@@ -126,7 +126,9 @@ class BiLevel:
             terminated = active & (new_state.done > 0)
             t = jnp.where(terminated, self.episode_steps, c.t + active.astype(jnp.int32))
             nxt = Carry(new_state, new_mem, t)
-            trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active} if record else None
+            # qpos: every coordinate (the goal's and an obstacle's slide joints too), for a replay of the episode
+            trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active,
+                     "qpos": state.pipeline_state.qpos} if record else None
             return nxt, (reward, trace)
 
         carry = carry.replace(memory=memory)

@@ -3,6 +3,10 @@ undiscounted return, mean and 95 % confidence interval (`evoctl.eval.stats`).
 
 The episode keys come from `eval.seed` alone (not the training seed), so every run of a comparison is scored on
 the same episodes. rho acts with its mode (the `random` baseline samples uniformly); beta is the final controller.
+
+Appendix J.10's ablation replaces a trained EvoControl rho by a uniformly random or an all-zero high-level action
+at every high-level step (`rho`: `random`, `zero`; `trained` is rho itself): the low level then gets no
+information from the high level, and the return says how much it relied on it.
 """
 
 from __future__ import annotations
@@ -16,7 +20,30 @@ from evoctl.learn import ppo
 from evoctl.learn.evocontrol import EvoControl, EvoState
 
 
-def policy_and_params(ec: EvoControl, state: EvoState):
+RHOS = ("trained", "random", "zero")  # the high-level actions `evoctl eval --rho` evaluates a low level under
+RHO_LABELS = {"trained": "trained rho", "random": "random rho (a_k ~ U[-1, 1])", "zero": "zero rho (a_k = 0)"}
+
+
+def rho_refusal(cfg, rho: str) -> str | None:
+    """Why `rho` cannot replace this run's high level (one line), or None where it can."""
+    if rho not in RHOS:
+        return f"--rho: expected one of {', '.join(RHOS)}, got {rho!r}"
+    if rho != "trained" and cfg.method != "evocontrol":
+        return (f"--rho {rho}: only for evocontrol runs (it ablates the high level an evolved low level was trained "
+                f"with); this run's method is {cfg.method}, whose low level is a fixed law")
+    return None
+
+
+def ablated_policy(params, obs, key):
+    """rho replaced (appendix J.10): a ~ U[-1, 1]^n (the `random` baseline's draw) where `params` is 1, a = 0 where
+    it is 0. Random and zero are one program: only the parameters differ."""
+    return jnp.where(params > 0, ppo.random_policy(params, obs, key), 0.0)
+
+
+def policy_and_params(ec: EvoControl, state: EvoState, rho: str = "trained"):
+    if rho != "trained":
+        n = ec.ppo.env.action_size
+        return ablated_policy, jnp.full((n,), 1.0 if rho == "random" else 0.0, jnp.float32)
     if ec.cfg.method == "random":
         return ppo.random_policy, ppo.random_params(ec.ppo.env.action_size)
     return ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
@@ -27,10 +54,11 @@ def episode_keys(seed: int, episodes: int) -> jax.Array:
 
 
 def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, batch: int = 128,
-                     final_alpha: str | None = None) -> np.ndarray:
+                     final_alpha: str | None = None, rho: str = "trained") -> np.ndarray:
     """Returns of `episodes` episodes, evaluated in fixed-size batches (one compiled shape). `final_alpha`: the
-    evaluated controller's alpha (`section` or `zero`; default the config's `eval.final_alpha`)."""
-    policy, params = policy_and_params(ec, state)
+    evaluated controller's alpha (`section` or `zero`; default the config's `eval.final_alpha`); `rho`: the high
+    level (`RHOS`)."""
+    policy, params = policy_and_params(ec, state, rho)
     beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
     bl = ec.bilevel
     run = jax.jit(jax.vmap(lambda k, p, b: bl.episode_return(k, policy, p, b), in_axes=(0, None, None)))
@@ -46,16 +74,16 @@ def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, 
     return np.concatenate(out)
 
 
-def trace(ec: EvoControl, state: EvoState, seed: int, final_alpha: str | None = None) -> dict:
-    """One recorded evaluation episode (the first of the evaluation seed), for trajectory plots."""
-    policy, params = policy_and_params(ec, state)
+def trace(ec: EvoControl, state: EvoState, seed: int, final_alpha: str | None = None, rho: str = "trained") -> dict:
+    """One recorded evaluation episode (the first of the evaluation seed), for trajectory plots and replays."""
+    policy, params = policy_and_params(ec, state, rho)
     key = episode_keys(seed, 1)[0]
     beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
     tr = jax.jit(lambda k: ec.bilevel.episode_trace(k, policy, params, beta))(key)
     return jax.tree_util.tree_map(np.asarray, tr)
 
 
-def summary(ec: EvoControl, returns: np.ndarray, final_alpha: str | None = None) -> dict:
+def summary(ec: EvoControl, returns: np.ndarray, final_alpha: str | None = None, rho: str = "trained") -> dict:
     cfg = ec.cfg
     final_alpha = final_alpha or cfg.eval.final_alpha
     zero = final_alpha == "zero" and ec.schedule.evocontrol
@@ -71,6 +99,7 @@ def summary(ec: EvoControl, returns: np.ndarray, final_alpha: str | None = None)
         "std_return": float(np.std(returns, ddof=1)) if returns.size > 1 else 0.0,
         "alpha": 0.0 if zero else ec.schedule.final_alpha,
         "final_alpha": final_alpha,
+        "rho": rho,
         "returns": [float(r) for r in returns],
     }
 

@@ -5,6 +5,8 @@ File names depend only on env / Kp / method / variant:
   state_visitation_<env>[_kp<Kp>].png    histogram of q over the recorded evaluation episodes
   trajectory_<env>[_kp<Kp>]_<method>[_<variant>].png  a_k, q, goal, u_t, r_t of one episode (no Kp in the name
       for the Kp-free methods: one figure serves every Kp table)
+  rho_ablation_<env>_kp<Kp>_evocontrol_<variant>.png  appendix J.10 (Figures 24-25): a_k, q with the goal, r_t
+      and R of the same episode under the trained, a random and a zero rho, side by side (EvoControl rows only)
 The Kp part of the first two is there only when the environment has tables for several Kp.
 
 Figures are drawn on an Agg canvas of their own, never through pyplot, so no global backend or state is touched.
@@ -208,6 +210,57 @@ def plot_trajectory(g: Group, run: RunEval, ref: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_rho_ablation(g: Group, run: RunEval, path: Path) -> Path:
+    """Figures 24-25: `run`'s recorded episode under each high level (`run.trace` and `run.rho_traces`), one column
+    each, the rows sharing their y-axis so the columns compare."""
+    from evoctl.eval.evaluate import RHO_LABELS, RHOS
+
+    traces = [(rho, run.trace if rho == "trained" else run.rho_traces[rho]) for rho in RHOS]
+    fig = _figure(12, 6.5)
+    axes = fig.subplots(3, len(traces), sharex=True, sharey="row", squeeze=False)
+    G = int(run.cfg.control.G)
+    for col, (rho, tr) in enumerate(traces):
+        r = np.asarray(tr["reward"], np.float64)
+        t = np.arange(r.size)
+        q = np.asarray(tr["q"], np.float64).reshape(r.size, -1)
+        a = np.asarray(tr["high_level_action"], np.float64)
+        a = a.reshape(a.shape[0], -1)[: math.ceil(r.size / G)]
+        ax_a, ax_q, ax_r = axes[:, col]
+        for j in range(a.shape[1]):  # a_k holds for the G low-level steps of its high-level step
+            ax_a.step(np.arange(a.shape[0] + 1) * G, np.append(a[:, j], a[-1, j]), where="post", lw=1,
+                      color=f"C{j % 10}")
+        for j in range(q.shape[1]):
+            ax_q.plot(t, q[:, j], lw=1, color=f"C{j % 10}", label="q_0" if q.shape[1] == 1 else None)
+        if tr["goal"] is not None:
+            ax_q.axhline(tr["goal"], color="red", lw=1.5, label="q_goal")
+        ax_r.plot(t, r, color="C3", lw=1)
+        ax_a.set_title(f"{RHO_LABELS[rho]}\nR = {fmt(float(r.sum()), 4)}", fontsize=9)
+        ax_r.set_xlabel(f"low-level step t ({1.0 / tr['dt']:g} Hz)", fontsize=8)
+        for ax in (ax_a, ax_q, ax_r):
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=7)
+    axes[0, 0].set_ylabel("a_k (high-level action)", fontsize=8)
+    axes[1, 0].set_ylabel("q (rad)", fontsize=8)
+    axes[2, 0].set_ylabel("r_t", fontsize=8)
+    if axes[1, 0].get_legend_handles_labels()[0]:
+        axes[1, 0].legend(fontsize=7, loc="best")
+    kp_label = f", K_p = {kp_text(g.kp)}" if g.kp is not None else ""
+    fig.suptitle(f"{g.label} without the high level's information (appendix J.10) — {ENV_LABELS.get(g.env, g.env)}"
+                 f"{kp_label}, training seed {run.cfg.seed}", fontsize=10)
+    return _save(fig, path)
+
+
+def rho_ablation_plots(t: dict, plots_dir: Path) -> dict:
+    """Table `t`'s J.10 figures, {row label: path}: one per EvoControl row whose run has the ablated episodes."""
+    files = {}
+    for g in t["groups"]:
+        run = next((r for r in g.runs if r.trace and {"random", "zero"} <= set(r.rho_traces)), None)
+        if run is not None:
+            path = plots_dir / f"rho_ablation_{t['env']}_{kp_slug(g.kp)}_{g.slug}.png"
+            files[g.label] = plot_rho_ablation(g, run, path)
+    return files
+
+
 # --- one table's figures ------------------------------------------------------------------------------------------
 def table_plots(t: dict, plots_dir: Path, drawn: set[str]) -> dict:
     """Draw table `t`'s figures into `plots_dir`: {"learning_curves": path, "state_visitation": path,
@@ -229,4 +282,5 @@ def table_plots(t: dict, plots_dir: Path, drawn: set[str]) -> dict:
             plot_trajectory(g, run, t["ref"], path)
             drawn.add(path.name)
         files["trajectories"][g.label] = path
+    files["rho_ablations"] = rho_ablation_plots(t, plots_dir)
     return files

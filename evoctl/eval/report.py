@@ -6,6 +6,8 @@ Tables 3-5 with their normalised scores (`evoctl.eval.tables`), and each table g
   OUT/report.md      the tables as Markdown, with links to the figures and notes on the runs
   OUT/report.json    the same rows and normalisations, every run, and the figures' paths relative to OUT
   OUT/plots/*.png    file names as `evoctl.eval.plots` lists them
+  OUT/replays/*.html each run's first evaluation episode in brax's HTML viewer (`evoctl.eval.replay`):
+                     replay_<env>[_kp<Kp>]_<method>[_<variant>]_s<seed>.html
 """
 
 from __future__ import annotations
@@ -20,13 +22,14 @@ import numpy as np
 from evoctl.eval.cache import RunEval, atomic_write_text, evaluate_run
 from evoctl.eval.stats import ci95
 from evoctl.eval.plots import table_plots
-from evoctl.eval.tables import build_tables, group_row, group_runs, table_markdown
+from evoctl.eval.tables import build_tables, group_row, group_runs, kp_slug, table_markdown
 from evoctl.rundir import RunDirError
 
 log = logging.getLogger(__name__)
 
 REPORT_FORMAT = "evoctl-report/1"
 PLOTS_DIR = "plots"
+REPLAYS_DIR = "replays"
 
 
 def write_report(run_dirs: list[Path], out: Path, episodes: int | None = None, eval_seed: int | None = None,
@@ -73,6 +76,8 @@ def render_report(evals: list[RunEval], out: Path, per_kp: bool = False, plots: 
           ""]
     js_tables = []
     drawn: set[str] = set()  # trajectory files drawn so far, shared by the Kp tables of an environment
+    replayed: dict[Path, Path] = {}  # run directory -> its replay (a Kp-free run is in every Kp table)
+    envs: dict[str, Any] = {}  # one environment (its model) for the replays of every run of it
     for t in tables:
         rows = [group_row(g, t["ref"]) for g in t["groups"]]
         files: dict[str, Any] = table_plots(t, out / PLOTS_DIR, drawn) if plots else {}
@@ -82,6 +87,13 @@ def render_report(evals: list[RunEval], out: Path, per_kp: bool = False, plots: 
                       f"![state visitation]({PLOTS_DIR}/{files['state_visitation'].name})\n")
             md.append("Trajectories: " + ", ".join(f"[{label}]({PLOTS_DIR}/{p.name})"
                                                    for label, p in files["trajectories"].items()) + "\n")
+            if files["rho_ablations"]:
+                md.append("Without the high level's information (appendix J.10: trained, random and zero ρ): "
+                          + ", ".join(f"[{label}]({PLOTS_DIR}/{p.name})" for label, p in files["rho_ablations"].items())
+                          + "\n")
+            files["replays"] = table_replays(t, out / REPLAYS_DIR, replayed, envs)
+            md.append("Replays (brax's viewer, first evaluation episode): " + ", ".join(
+                f"[{label}]({REPLAYS_DIR}/{p.name})" for label, p in files["replays"].items()) + "\n")
         ref = dict(t["ref"])
         if "best_baseline" in ref and isinstance(ref["best_baseline"]["kp"], tuple):
             ref["best_baseline"] = {**ref["best_baseline"], "kp": list(ref["best_baseline"]["kp"])}
@@ -103,11 +115,40 @@ def render_report(evals: list[RunEval], out: Path, per_kp: bool = False, plots: 
                   "variant": e.cfg.variant if e.cfg.method == "evocontrol" else None, "seed": int(e.cfg.seed),
                   "kp": e.cfg.control.kp, "checkpoint": e.checkpoint, "episodes": e.episodes,
                   "eval_seed": e.eval_seed, "mean_return": float(np.mean(e.returns)), "ci95": ci95(e.returns),
-                  "finished": e.finished, "cached": e.cached} for e in evals],
+                  "finished": e.finished, "cached": e.cached,
+                  "replay": str(replayed[Path(e.run_dir).resolve()].relative_to(out))
+                  if Path(e.run_dir).resolve() in replayed else None} for e in evals],
         "notes": notes,
     }
     atomic_write_text(out / "report.json", json.dumps(report, indent=1))
     return out
+
+
+def table_replays(t: dict, replays_dir: Path, replayed: dict[Path, Path], envs: dict) -> dict:
+    """Write a replay of each run of table `t` that has a recorded episode: {"<row label>, seed <s>": path}.
+    `replayed` holds the runs written for earlier tables (and gets this table's); `envs` the environments built."""
+    from evoctl.envs import build_env
+    from evoctl.eval.replay import replay_html
+
+    files = {}
+    for g in t["groups"]:
+        for r in g.runs:
+            if not r.trace or "qpos" not in r.trace:  # (a trace recorded without the replay's frames)
+                continue
+            key = Path(r.run_dir).resolve()
+            if key not in replayed:
+                stem = f"replay_{t['env']}{f'_{kp_slug(g.kp)}' if g.kp is not None else ''}_{g.slug}_s{r.cfg.seed}"
+                path, n = replays_dir / f"{stem}.html", 1
+                while path in replayed.values():  # two run directories of one config and seed
+                    n += 1
+                    path = replays_dir / f"{stem}_{n}.html"
+                if r.cfg.env not in envs:
+                    envs[r.cfg.env] = build_env(r.cfg.env)  # (the bodies' shapes: episode length and dt do not show)
+                replays_dir.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(path, replay_html(envs[r.cfg.env], r.trace))
+                replayed[key] = path
+            files[f"{g.label}, seed {r.cfg.seed}"] = replayed[key]
+    return files
 
 
 def _rel(files: dict, out: Path) -> dict:
