@@ -201,57 +201,6 @@ def test_eval_json(trained_run, capsys):
     assert result["method"] == "evocontrol" and result["variant"] == "full_state"
 
 
-def replay_states(html: str) -> dict:
-    """The system and frames inside a brax viewer page (the page's base64 zlib'd JSON)."""
-    import base64
-    import re
-    import zlib
-
-    (blob,) = re.findall(r'var system = "([^"]+)"', html)
-    return json.loads(zlib.decompress(base64.b64decode(blob)))
-
-
-def test_eval_rho_zero_feeds_zero_actions_and_html_replays_that_episode(trained_run, tmp_path, capsys, monkeypatch):
-    """`--rho zero`: every high-level step of the evaluation (8 episodes x 6 high-level steps) and of the replayed
-    episode gets the action 0, recorded where the bi-level rollout receives it; the trained rho's return is printed
-    and kept beside it in eval.json under its own key. `--html`: brax's viewer page holds the episode's frames,
-    one every 8 low-level steps, whose arm angles are the recorded episode's."""
-    from evoctl.control.bilevel import BiLevel
-
-    assert main(["eval", str(trained_run), "--json"]) == 0  # the trained rho's entry (read back if there already)
-    trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    seen = []
-    real = BiLevel.high_level_step
-
-    def recording(self, carry, action, beta, record=False, hold=True):
-        jax.debug.callback(lambda a: seen.append(np.asarray(a).reshape(-1, 1)), action)
-        return real(self, carry, action, beta, record, hold)
-
-    monkeypatch.setattr(BiLevel, "high_level_step", recording)
-    page = tmp_path / "zero.html"
-    assert main(["eval", str(trained_run), "--rho", "zero", "--json", "--html", str(page)]) == 0
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    actions = np.concatenate(seen)
-    assert actions.shape == (8 * 6 + 6, 1) and np.all(actions == 0.0)
-    assert result["rho"] == "zero" and not result["cached"]
-    assert result["trained_rho"] == {"mean_return": trained["mean_return"], "ci95": trained["ci95"]}
-    cache = json.loads((trained_run / "eval.json").read_text())
-    key = f"{result['checkpoint']}|episodes=8|seed={result['eval_seed']}"
-    assert cache["evaluations"][key]["returns"] == trained["returns"]
-    assert cache["evaluations"][key + "|rho=zero"]["returns"] == result["returns"] != trained["returns"]
-
-    trace = cache["traces"][f"{result['checkpoint']}|seed={result['eval_seed']}|rho=zero"]
-    assert np.all(np.asarray(trace["high_level_action"]) == 0.0)
-    system = replay_states(page.read_text())
-    frames = system["states"]["x"]
-    assert len(frames) == 12 == result["html"]["frames"]  # 96 low-level steps, a frame every 8 at 500 Hz
-    assert system["opt"]["timestep"] == pytest.approx(8 * 0.002)  # played at the episode's own speed
-    assert "body0" in system["link_names"]
-    rot = np.asarray([f["rot"][system["link_names"].index("body0")] for f in frames])  # (w, x, y, z) about z
-    angle = 2 * np.arctan2(rot[:, 3], rot[:, 0])
-    np.testing.assert_allclose(np.angle(np.exp(1j * (angle - np.asarray(trace["q"])[::8, 0]))), 0, atol=1e-5)
-
-
 def test_eval_rho_refused_where_there_is_no_evolved_low_level(tmp_path, capsys):
     from evoctl.rundir import create
 

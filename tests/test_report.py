@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -220,6 +221,7 @@ def test_plots_exist_and_are_images(report):
         "trajectory_reacher1d_kp1_pd_position.png",
         "trajectory_reacher1d_random.png",
         "trajectory_reacher1d_kp1_evocontrol_full_state.png",
+        "rho_ablation_reacher1d_kp1_evocontrol_full_state.png",
     ])
     assert plots["learning_curves"] == "plots/learning_curves_reacher1d.png"
     assert set(plots["trajectories"]) == {"Fixed Cont. - PD Position", "Fixed Cont. - Random",
@@ -232,6 +234,82 @@ def test_plots_exist_and_are_images(report):
         assert float(np.std(img[..., :3])) > 0.01  # not a blank canvas
     md = (out / "report.md").read_text()
     assert "](plots/learning_curves_reacher1d.png)" in md
+
+
+def replay_states(html: str) -> dict:
+    """The system and frames inside a brax viewer page (the page's base64 zlib'd JSON)."""
+    import base64
+    import re
+    import zlib
+
+    (blob,) = re.findall(r'var system = "([^"]+)"', html)
+    return json.loads(zlib.decompress(base64.b64decode(blob)))
+
+
+def test_rho_ablation_episodes_and_replays(runs, report):
+    """The EvoControl run's episode is recorded under the trained, a random and a zero rho (appendix J.10): the
+    same episode (its goal), zero actions for the zero rho, fresh U[-1, 1] draws for the random one; every run gets
+    a replay linked from the report, holding its episode's frames."""
+    out, data = report
+    cache = json.loads((runs["evocontrol-full_state-s0"] / "eval.json").read_text())
+    tr = {t["rho"]: t for t in cache["traces"].values()}
+    assert set(tr) == {"trained", "random", "zero"}
+    assert len({t["goal"] for t in tr.values()}) == 1
+    zero, rand = np.asarray(tr["zero"]["high_level_action"]), np.asarray(tr["random"]["high_level_action"])
+    assert zero.shape == rand.shape == (6, 1) and np.all(zero == 0.0)
+    assert np.all(np.abs(rand) <= 1.0) and len(np.unique(rand)) == 6
+    assert not np.array_equal(np.asarray(tr["trained"]["high_level_action"]), rand)
+    md = (out / "report.md").read_text()
+    assert "](plots/rho_ablation_reacher1d_kp1_evocontrol_full_state.png)" in md
+    runs_by_method = {r["method"]: r for r in data["runs"]}
+    assert runs_by_method["evocontrol"]["replay"] == "replays/replay_reacher1d_kp1_evocontrol_full_state_s0.html"
+    for r in data["runs"]:
+        assert f"]({r['replay']})" in md
+        frames = replay_states((out / r["replay"]).read_text())["states"]["x"]
+        assert len(frames) == 12  # 96 low-level steps, a frame every 8
+
+
+def test_eval_rho_zero_feeds_zero_actions_and_html_replays_that_episode(runs, report, tmp_path, capsys,
+                                                                       monkeypatch):
+    """`evoctl eval --rho zero`: every high-level step of the evaluation (8 episodes x 6 high-level steps) gets the
+    action 0, recorded where the bi-level rollout receives it; the trained rho's return (the report's, read back)
+    is printed beside it, and eval.json keeps the two under their own keys. `--html`: brax's viewer page holds the
+    episode's frames, one every 8 low-level steps, whose arm angles are the recorded episode's."""
+    import weakref
+
+    from evoctl.cli import main
+    from evoctl.control.bilevel import BiLevel
+    from evoctl.eval import evaluate
+
+    seen = []
+    real = BiLevel.high_level_step
+
+    def recording(self, carry, action, beta, record=False, hold=True):
+        jax.debug.callback(lambda a: seen.append(np.asarray(a).reshape(-1, 1)), action)
+        return real(self, carry, action, beta, record, hold)
+
+    monkeypatch.setattr(BiLevel, "high_level_step", recording)
+    monkeypatch.setattr(evaluate, "_PROGRAMS", weakref.WeakKeyDictionary())  # compiled again, with the recorder
+    run_dir, page = runs["evocontrol-full_state-s0"], tmp_path / "zero.html"
+    assert main(["eval", str(run_dir), "--rho", "zero", "--json", "--html", str(page)]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    actions = np.concatenate(seen)
+    assert actions.shape == (8 * 6, 1) and np.all(actions == 0.0)  # (the replayed episode: the report's record)
+    assert result["rho"] == "zero" and not result["cached"] and len(result["returns"]) == 8
+    cache = json.loads((run_dir / "eval.json").read_text())
+    key = f"{result['checkpoint']}|episodes=8|seed={result['eval_seed']}"
+    trained = cache["evaluations"][key]
+    assert result["trained_rho"] == {"mean_return": trained["mean_return"], "ci95": trained["ci95"]}
+    assert cache["evaluations"][key + "|rho=zero"]["returns"] == result["returns"] != trained["returns"]
+
+    trace = cache["traces"][f"{result['checkpoint']}|seed={result['eval_seed']}|rho=zero"]
+    system = replay_states(page.read_text())
+    frames = system["states"]["x"]
+    assert len(frames) == 12 == result["html"]["frames"]  # 96 low-level steps, a frame every 8 at 500 Hz
+    assert system["opt"]["timestep"] == pytest.approx(8 * 0.002)  # played at the episode's own speed
+    rot = np.asarray([f["rot"][system["link_names"].index("body0")] for f in frames])  # (w, x, y, z) about z
+    angle = 2 * np.arctan2(rot[:, 3], rot[:, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (angle - np.asarray(trace["q"])[::8, 0]))), 0, atol=1e-5)
 
 
 def test_learning_curve_counts_rho_steps(runs):
@@ -261,10 +339,12 @@ def test_eval_cache_reused_without_reevaluating(runs, report, tmp_path, monkeypa
     _, first = report
     for d in runs.values():
         cache = json.loads((d / "eval.json").read_text())
-        (key,) = cache["evaluations"]
+        (key,) = [k for k in cache["evaluations"] if "|rho=" not in k]  # (`evoctl eval --rho` adds its own)
         ckpt = cache["evaluations"][key]["checkpoint"]
         assert key == f"{ckpt}|episodes=8|seed=1000003" and ckpt.startswith("ckpt-")
-        assert len(cache["evaluations"][key]["returns"]) == 8 and len(cache["traces"]) == 1
+        assert len(cache["evaluations"][key]["returns"]) == 8
+        rhos = ["", "|rho=random", "|rho=zero"] if "evocontrol" in d.name else [""]  # J.10's, for EvoControl
+        assert sorted(cache["traces"]) == [f"{ckpt}|seed=1000003{rho}" for rho in rhos]
 
     def boom(*a, **k):
         raise AssertionError("re-evaluated although eval.json had the result")

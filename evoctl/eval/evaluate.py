@@ -11,6 +11,8 @@ information from the high level, and the return says how much it relied on it.
 
 from __future__ import annotations
 
+import weakref
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,6 +42,20 @@ def ablated_policy(params, obs, key):
     return jnp.where(params > 0, ppo.random_policy(params, obs, key), 0.0)
 
 
+# Compiled evaluation programs, per EvoControl, per what they compute and per high level (`trained`, or `ablated`
+# for the random and zero rho alike): parameters, beta and keys are arguments, so a second call compiles nothing.
+_PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _program(ec: EvoControl, what: str, rho: str, policy, make):
+    """The jitted `make(policy)` for (ec, what, rho's kind), built on first use."""
+    programs = _PROGRAMS.setdefault(ec, {})
+    key = (what, "trained" if rho == "trained" else "ablated")
+    if key not in programs:
+        programs[key] = make(policy)
+    return programs[key]
+
+
 def policy_and_params(ec: EvoControl, state: EvoState, rho: str = "trained"):
     if rho != "trained":
         n = ec.ppo.env.action_size
@@ -61,7 +77,8 @@ def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, 
     policy, params = policy_and_params(ec, state, rho)
     beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
     bl = ec.bilevel
-    run = jax.jit(jax.vmap(lambda k, p, b: bl.episode_return(k, policy, p, b), in_axes=(0, None, None)))
+    run = _program(ec, "returns", rho, policy, lambda pol: jax.jit(
+        jax.vmap(lambda k, p, b: bl.episode_return(k, pol, p, b), in_axes=(0, None, None))))
     keys = np.asarray(episode_keys(seed, episodes))
     batch = min(batch, episodes)
     out = []
@@ -79,7 +96,9 @@ def trace(ec: EvoControl, state: EvoState, seed: int, final_alpha: str | None = 
     policy, params = policy_and_params(ec, state, rho)
     key = episode_keys(seed, 1)[0]
     beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
-    tr = jax.jit(lambda k: ec.bilevel.episode_trace(k, policy, params, beta))(key)
+    bl = ec.bilevel  # (the programs hold the rollout, not `ec`: _PROGRAMS' keys stay collectable)
+    run = _program(ec, "trace", rho, policy, lambda pol: jax.jit(lambda k, p, b: bl.episode_trace(k, pol, p, b)))
+    tr = run(key, params, beta)
     return jax.tree_util.tree_map(np.asarray, tr)
 
 
