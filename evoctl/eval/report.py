@@ -92,8 +92,9 @@ def render_report(evals: list[RunEval], out: Path, per_kp: bool = False, plots: 
                           + ", ".join(f"[{label}]({PLOTS_DIR}/{p.name})" for label, p in files["rho_ablations"].items())
                           + "\n")
             files["replays"] = table_replays(t, out / REPLAYS_DIR, replayed, envs)
-            md.append("Replays (brax's viewer, first evaluation episode): " + ", ".join(
-                f"[{label}]({REPLAYS_DIR}/{p.name})" for label, p in files["replays"].items()) + "\n")
+            if files["replays"]:
+                md.append("Replays (brax's viewer, first evaluation episode): " + ", ".join(
+                    f"[{label}]({REPLAYS_DIR}/{p.name})" for label, p in files["replays"].items()) + "\n")
         ref = dict(t["ref"])
         if "best_baseline" in ref and isinstance(ref["best_baseline"]["kp"], tuple):
             ref["best_baseline"] = {**ref["best_baseline"], "kp": list(ref["best_baseline"]["kp"])}
