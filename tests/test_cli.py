@@ -201,6 +201,19 @@ def test_eval_json(trained_run, capsys):
     assert result["method"] == "evocontrol" and result["variant"] == "full_state"
 
 
+def test_eval_rho_refused_where_there_is_no_evolved_low_level(tmp_path, capsys):
+    from evoctl.rundir import create
+
+    run_dir = create(tmp_path / "pd", load_config(TINY, ["method=pd_position"]))
+    assert main(["eval", str(run_dir), "--rho", "random"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [err] and "--rho random: only for evocontrol runs" in err and "pd_position" in err
+    assert main(["eval", str(tmp_path / "nope"), "--rho", "zero"]) == 2
+    assert "no such run directory" in capsys.readouterr().err and not (tmp_path / "nope").exists()
+    assert main(["eval", str(run_dir), "--html", str(tmp_path / "missing" / "r.html")]) == 2
+    assert "--html" in capsys.readouterr().err
+
+
 def _leaves(state):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
 
