@@ -155,3 +155,14 @@ def test_ray_workers_split_rhos_population_to_the_in_process_bits(cfg, units, re
     finally:
         pool.close()
         ray.shutdown()
+
+
+def test_learning_curve_counts_rho_steps_of_pgpe_generations(cfg, units):
+    """With rho trained by PGPE a high-level unit is a generation: its rho steps are the population's episodes."""
+    from evoctl.training.curve import LearningCurve
+
+    curve = LearningCurve(cfg, units, set())
+    info = {"section": 1, "phase": "ppo", "step": 0, "env_steps": 0, "alpha": 1.0}
+    episode = units.ec.bilevel.horizon
+    generations = units.ec.schedule.updates_per_section
+    assert curve.values(info, np.zeros(2))["rho_steps"] == generations * cfg.rho_es.pop_size * cfg.rho_es.rollouts * episode

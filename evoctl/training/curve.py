@@ -23,7 +23,12 @@ class LearningCurve:
     def __init__(self, cfg: Config, units: Units, recorded: set[int]):
         """`recorded`: the `units_done` of the points the run's metrics hold already (a resumed run's)."""
         self.every = cfg.eval.every
-        self.rho_per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
+        # rho steps a high-level unit takes: a PPO update's batch, or (high_level: pgpe) a generation's episodes.
+        ec = units.ec
+        if ec.rho_by_pgpe:
+            self.rho_per_update = cfg.rho_es.pop_size * cfg.rho_es.rollouts * ec.bilevel.horizon
+        else:
+            self.rho_per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
         self.units = units
         self.schedule: Schedule = units.ec.schedule
         self.keys = evaluation_keys(cfg.eval.seed, cfg.eval.curve_episodes) if self.every else None
