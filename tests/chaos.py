@@ -146,7 +146,7 @@ class Churning(RayExecutor):
         super().__init__(pool, learner)
         self.churn, self.generation = churn, 0
 
-    def evaluate(self, state):
+    def evaluate(self, state, *population):
         self.generation += 1
         self.churn(self.generation)
-        return super().evaluate(state)
+        return super().evaluate(state, *population)

@@ -24,7 +24,7 @@ import ray
 import ray._private.ray_constants as ray_constants
 from ray._raylet import AuthenticationTokenLoader
 
-from evoctl.runtime.units import units_for
+from evoctl.runtime.units import BETA, units_for
 from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
@@ -111,7 +111,9 @@ def connect(cfg, address: str | None = None) -> bool:
             else:
                 _use_run_token()
                 with _loopback_node():
-                    ray.init(dashboard_host=cfg.service.dashboard_host)
+                    # "local": always a new Ray of this run's own, never a cluster `ray start` left on this host
+                    # (ray.init would join that one, under another token and off loopback).
+                    ray.init(address="local", dashboard_host=cfg.service.dashboard_host)
     except (ConnectionError, RuntimeError, ValueError) as err:
         if not address:
             disconnect()
@@ -138,10 +140,11 @@ class RayExecutor:
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
         pool = ESWorkerPool(cfg, workers)
+        learner = learner and cfg.high_level == "ppo"  # a PGPE-trained rho has no PPO update to run
         return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray)
 
-    def evaluate(self, state):
-        return self.pool.evaluate(self.units.es_inputs(state))
+    def evaluate(self, state, population: str = BETA):
+        return self.pool.evaluate(self.units.es_inputs(state, population), population)
 
     def ppo_update(self, state):
         return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)
