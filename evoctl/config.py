@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 METHODS = (
     "evocontrol",
@@ -136,6 +136,16 @@ class PPOConfig(_Strict):
         return self
 
 
+class LowLevelPPOConfig(PPOConfig):
+    """PPO of the low level (`low_level: ppo`, appendix J.1): the high level's hyperparameters (F.1), with one env
+    step a low-level (500 Hz) step."""
+
+    total_steps: int | None = Field(
+        None, gt=0, description="low-level (500 Hz) steps the low level's PPO takes over the whole run; null: "
+        "ppo.total_steps x control.G (J.1: 1M x G)")
+    hidden: int = Field(256, gt=0, description="width of the critic's 2-layer tanh trunk (the actor is beta_NN)")
+
+
 class ESConfig(_Strict):
     sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
     generations: int = Field(8, gt=0, description="PGPE generations per section")
@@ -212,15 +222,28 @@ class Config(_Strict):
         "evocontrol", description="evocontrol, or a baseline: a fixed PD law, direct torque or random actions")
     variant: Literal[VARIANTS] = Field(  # type: ignore[valid-type]
         "full_state", description="evocontrol's beta_NN inputs and outputs (Table 2)")
+    low_level: Literal["pgpe", "ppo"] = Field(
+        "pgpe", description="what trains evocontrol's beta_NN: pgpe (neuroevolution, Algorithm 2) or ppo (the J.1 "
+        "ablation: PPO at 500 Hz, settings in low_ppo)")
     seed: int = Field(0, description="training seed")
     seeds: list[int] | None = Field(None, description="train these seeds together in one run (replaces seed)")
     env_options: EnvOptions = Field(EnvOptions(), description="options of one environment")
     control: ControlConfig = Field(ControlConfig(), description="the bi-level controller: rates and PD gains")
     ppo: PPOConfig = Field(PPOConfig(), description="PPO, the high-level policy rho")
     es: ESConfig = Field(ESConfig(), description="EvoControl's sections and PGPE, the low-level network beta_NN")
+    low_ppo: LowLevelPPOConfig = Field(LowLevelPPOConfig(), description="PPO of beta_NN at 500 Hz (low_level: ppo)")
     service: ServiceConfig = Field(ServiceConfig(), description="where the work runs (Ray); never changes results")
     checkpoint: CheckpointConfig = Field(CheckpointConfig(), description="checkpoint cadence; never changes results")
     eval: EvalConfig = Field(EvalConfig(), description="evoctl eval's defaults")
+
+    @field_validator("low_level")
+    @classmethod
+    def _low_level_needs_evocontrol(cls, v, info: ValidationInfo):
+        method = info.data.get("method")  # absent when the method itself is invalid (that error is reported)
+        if v != "pgpe" and method is not None and method != "evocontrol":
+            raise ValueError(f"{v} trains evocontrol's beta_NN; method {method} has no low-level network "
+                             "(use method: evocontrol, or leave low_level: pgpe)")
+        return v
 
     @field_validator("seeds")
     @classmethod

@@ -94,6 +94,39 @@ class BiLevel:
         layers = beta.flat if self.beta is None else self.beta.unravel(beta.flat)
         return BetaLayers(layers, beta.alpha)
 
+    def begin_action(self, carry: Carry, action: jax.Array) -> tuple[Carry, jax.Array]:
+        """A high-level action arrives: (carry with the PD law's memory of it, the decoded target)."""
+        memory = pd.new_high_level_action(carry.memory, self.env.joint_pos(carry.env_state))
+        target = pd.decode(self.law, action, self.env.joints, self.max_velocity, memory)
+        return carry.replace(memory=memory), target
+
+    def pd_terms(self, c: Carry, target: jax.Array):
+        """(q, qdot, e, edot, u_PD) at the current low-level step."""
+        env, state = self.env, c.env_state
+        q, qd = env.joint_pos(state), env.joint_vel(state)
+        e, edot = pd.errors(self.law, target, c.memory, q, qd)
+        u = pd.torque(self.law, target, e, edot, self.gains.kp, self.gains.kd, env.joints)
+        return q, qd, e, edot, u
+
+    def nn_observation(self, c: Carry, target, e, q, qd, i) -> jax.Array:
+        """beta_NN's Table 2 observation at low-level step i of the current high-level action."""
+        return lowlevel.observation(self.beta.variant, c.env_state.obs, target, e, q, qd, i / self.G)
+
+    def physics_step(self, c: Carry, target: jax.Array, u: jax.Array, hold: bool) -> tuple[Carry, jax.Array]:
+        """One low-level step under torque `u`: (carry, reward). A step past the episode's end earns nothing and,
+        with `hold`, leaves the state as it was; a terminating step moves the step counter to the end."""
+        state, mem = c.env_state, c.memory
+        new_state = self.env.step(state, u)
+        new_mem = pd.advance(self.law, mem, target, self.dt, self.env.joints)
+        active = c.t < self.episode_steps
+        if hold:
+            keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)
+            new_state, new_mem = keep(new_state, state), keep(new_mem, mem)
+        reward = jnp.where(active, new_state.reward, 0.0)
+        terminated = active & (new_state.done > 0)
+        t = jnp.where(terminated, self.episode_steps, c.t + active.astype(jnp.int32))
+        return Carry(new_state, new_mem, t), reward
+
     def high_level_step(
         self, carry: Carry, action: jax.Array, beta: BetaParams, record: bool = False, hold: bool = True
     ):
@@ -102,34 +135,21 @@ class BiLevel:
         Steps past the episode's end earn nothing; with `hold` they also leave the state as it was at the end (PPO
         bootstraps from that state's observation). A whole-episode return needs only the reward masked: without
         `hold` the rollout skips copying the whole physics state every step."""
-        env, joints = self.env, self.env.joints
+        joints = self.env.joints
         beta = self.unravel(beta)
-        memory = pd.new_high_level_action(carry.memory, env.joint_pos(carry.env_state))
-        target = pd.decode(self.law, action, joints, self.max_velocity, memory)
+        carry, target = self.begin_action(carry, action)
 
         def low_level(c: Carry, i):
-            state, mem = c.env_state, c.memory
-            q, qd = env.joint_pos(state), env.joint_vel(state)
-            e, edot = pd.errors(self.law, target, mem, q, qd)
-            u = pd.torque(self.law, target, e, edot, self.gains.kp, self.gains.kd, joints)
+            q, qd, e, edot, u = self.pd_terms(c, target)
             if self.beta is not None:
-                obs_nn = lowlevel.observation(self.beta.variant, state.obs, target, e, q, qd, i / self.G)
+                obs_nn = self.nn_observation(c, target, e, q, qd, i)
                 u_nn = self.beta.command(beta.layers, obs_nn, e, edot)
                 u = lowlevel.blend(beta.alpha, u, u_nn, joints)
-            new_state = env.step(state, u)
-            new_mem = pd.advance(self.law, mem, target, self.dt, joints)
+            nxt, reward = self.physics_step(c, target, u, hold)
             active = c.t < self.episode_steps
-            if hold:
-                keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)
-                new_state, new_mem = keep(new_state, state), keep(new_mem, mem)
-            reward = jnp.where(active, new_state.reward, 0.0)
-            terminated = active & (new_state.done > 0)
-            t = jnp.where(terminated, self.episode_steps, c.t + active.astype(jnp.int32))
-            nxt = Carry(new_state, new_mem, t)
             trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active} if record else None
             return nxt, (reward, trace)
 
-        carry = carry.replace(memory=memory)
         carry, (rewards, trace) = jax.lax.scan(low_level, carry, jnp.arange(self.G), unroll=self.unroll)
         return carry, jnp.sum(rewards), trace
 
@@ -164,7 +184,19 @@ class BiLevel:
         return flat
 
 
-# --- PPO's view: one env step = one high-level step ----------------------------------------------------------
+# --- PPO's views: one env step = one high-level step (rho's PPO) or one low-level step (J.1's beta PPO) ----------
+def episode_keys(key: jax.Array, steps: int) -> jax.Array:
+    """The keys of the fresh episodes that each of the next `steps` steps of an env with this key would begin
+    if its episode ended there, (steps, 2): each step splits one off the env's key chain, used or not. PPO
+    builds those episodes (`BiLevel.init`) outside its rollout, so the rollout's program holds no reset."""
+
+    def next_key(k, _):
+        k, k_ep = jax.random.split(k)
+        return k, k_ep
+
+    return jax.lax.scan(next_key, key, None, length=steps)[1]
+
+
 @struct.dataclass
 class HLState:
     carry: Carry
@@ -198,16 +230,7 @@ class HighLevelEnv:
         false = jnp.zeros((), bool)
         return HLState(carry, obs, zero, false, false, obs, zero, zero, k_next)
 
-    def episode_keys(self, key: jax.Array, steps: int) -> jax.Array:
-        """The keys of the fresh episodes that each of the next `steps` steps of an env with this key would begin
-        if its episode ended there, (steps, 2): each step splits one off the env's key chain, used or not. PPO
-        builds those episodes (`BiLevel.init`) outside its rollout, so the rollout's program holds no reset."""
-
-        def next_key(k, _):
-            k, k_ep = jax.random.split(k)
-            return k, k_ep
-
-        return jax.lax.scan(next_key, key, None, length=steps)[1]
+    episode_keys = staticmethod(episode_keys)
 
     def step(self, state: HLState, action: jax.Array, beta: BetaParams, start: Carry) -> HLState:
         """One high-level step; where it ends the episode, the env goes on from `start` (`BiLevel.init` of this
@@ -227,6 +250,92 @@ class HighLevelEnv:
             terminated=terminated,
             truncated=truncated,
             final_obs=carry.env_state.obs,
+            episode_return=jnp.where(ended, 0.0, ep_return),
+            returned_episode_return=jnp.where(ended, ep_return, state.returned_episode_return),
+            key=key,
+        )
+
+
+@struct.dataclass
+class LLState:
+    carry: Carry
+    target: jax.Array  # the current high-level action's decoded target
+    i: jax.Array  # int32: low-level steps taken under the current high-level action (0 .. G - 1)
+    obs: jax.Array  # beta_NN's observation for the next step (Table 2)
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array  # the observation the step reached, before any auto-reset
+    episode_return: jax.Array
+    returned_episode_return: jax.Array
+    key: jax.Array
+
+
+@dataclass(frozen=True)
+class LowLevelEnv:
+    """beta_NN's view for PPO (the J.1 ablation): one env step is one low-level step, the action a raw output of
+    beta_NN (`BetaNet.output` turns it into a command, blended with the PD law by alpha). rho is frozen: every G
+    steps it acts with `rho` (its mode) on the environment's observation. The frozen data `env.step` and `reset`
+    take is `(rho_params, alpha)`. Episodes are the bi-level rollout's (`episode_steps` low-level steps, the last
+    high-level action cut short), auto-resetting at their end like HighLevelEnv."""
+
+    bilevel: BiLevel
+    rho: Callable  # (rho_params, obs, key) -> action in [-1, 1]^n, deterministic
+
+    episode_keys = staticmethod(episode_keys)
+
+    @property
+    def observation_size(self) -> int:
+        return self.bilevel.beta.input_size
+
+    @property
+    def action_size(self) -> int:
+        return self.bilevel.beta.output_size
+
+    def _going_on(self, carry: Carry, target: jax.Array, i: jax.Array, rho_params):
+        """(carry, target, observation) at low-level step i of an episode: at i = 0 rho's next action arrives."""
+        acted, new_target = self.bilevel.begin_action(carry, self.rho(rho_params, carry.env_state.obs, None))
+        new = i == 0
+        carry = jax.tree_util.tree_map(lambda a, b: jnp.where(new, a, b), acted, carry)
+        target = jnp.where(new, new_target, target)
+        q, qd, e, _, _ = self.bilevel.pd_terms(carry, target)
+        return carry, target, self.bilevel.nn_observation(carry, target, e, q, qd, i)
+
+    def reset(self, key: jax.Array, frozen) -> LLState:
+        rho_params, _ = frozen
+        k_ep, k_next = jax.random.split(key)
+        carry = self.bilevel.init(k_ep)
+        i = jnp.zeros((), jnp.int32)
+        carry, target, obs = self._going_on(carry, jnp.zeros(self.bilevel.env.joints.n, jnp.float32), i, rho_params)
+        zero, false = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
+        return LLState(carry, target, i, obs, zero, false, false, obs, zero, zero, k_next)
+
+    def step(self, state: LLState, action: jax.Array, frozen, start: Carry) -> LLState:
+        """One low-level step; where it ends the episode, the env goes on from `start` (as HighLevelEnv.step)."""
+        rho_params, alpha = frozen
+        bl = self.bilevel
+        _, _, e, edot, u_pd = bl.pd_terms(state.carry, state.target)
+        u = lowlevel.blend(alpha, u_pd, bl.beta.output(action, e, edot), bl.env.joints)
+        # Every step starts inside its episode (an ended one was reset): no held state needed.
+        carry, reward = bl.physics_step(state.carry, state.target, u, hold=False)
+        ended = carry.t >= bl.episode_steps
+        terminated = ended & (carry.env_state.done > 0)
+        truncated = ended & ~terminated
+        key, _ = jax.random.split(state.key)  # the chain `episode_keys` follows
+        i = (state.i + 1) % self.bilevel.G
+        going_on = self._going_on(carry, state.target, i, rho_params)
+        fresh = self._going_on(start, state.target, jnp.zeros_like(i), rho_params)
+        next_carry, target, obs = jax.tree_util.tree_map(lambda a, b: jnp.where(ended, a, b), fresh, going_on)
+        ep_return = state.episode_return + reward
+        return LLState(
+            carry=next_carry,
+            target=target,
+            i=jnp.where(ended, 0, i),
+            obs=obs,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            final_obs=going_on[2],
             episode_return=jnp.where(ended, 0.0, ep_return),
             returned_episode_return=jnp.where(ended, ep_return, state.returned_episode_return),
             key=key,

@@ -110,9 +110,17 @@ class BetaNet:
         g = jax.nn.softplus(out) + GAIN_FLOOR
         return g[:n], g[n:]
 
+    @property
+    def output_size(self) -> int:
+        """Size of the network's raw output: a torque per joint, or (Kp, Kd) per joint."""
+        return self.module.out
+
     def command(self, params, obs: jax.Array, e: jax.Array, edot: jax.Array) -> jax.Array:
         """beta_NN's actuator command (ctrl units, inside the ctrl range), for unravelled `params`."""
-        out = self.raw(params, obs)
+        return self.output(self.raw(params, obs), e, edot)
+
+    def output(self, out: jax.Array, e: jax.Array, edot: jax.Array) -> jax.Array:
+        """The actuator command of a raw network output `out` (for PPO's low level: a Gaussian sample around it)."""
         lo, hi = self.joints.ctrl_low, self.joints.ctrl_high
         if self.output_kind == "gains":
             kp, kd = self.gains(out)

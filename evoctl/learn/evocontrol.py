@@ -10,6 +10,10 @@ One run is K sections (evoctl.learn.schedule). Section k:
   3. `end_section`: beta_NN takes the parameters `es.pick` names (`best`: the best member of this section's
      generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to the next section's.
 
+Under `low_level: ppo` (the J.1 ablation, evoctl.learn.low_ppo) step 2 is instead `low_level_update`s: PPO
+updates of beta_NN at 500 Hz with rho frozen (acting with its mode), on `low_ppo`, a PPO state of its own; step 3
+gives beta_NN the actor's parameters. PGPE's state is then carried unused.
+
 The final controller is the one Algorithm 2 line 21 builds in the last section: beta_NN with that section's alpha
 (1/K under linear annealing, 0 under none), `final_beta`; or, as the algorithm's last line anneals it, alpha = 0.
 
@@ -29,6 +33,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo
+from evoctl.learn.low_ppo import LowLevelPPO
 from evoctl.learn.schedule import DONE, ES_PHASE, PPO_PHASE, Schedule
 
 _EPISODE_SALT = 0x7FFFFFFF  # fold-in index for episode keys, far above any member's noise index
@@ -46,6 +51,7 @@ class EvoState:
     ppo: ppo.PPOState
     pgpe: pgpe.PGPEState
     run_key: jax.Array  # uint32[2]
+    low_ppo: ppo.PPOState | None = None  # beta_NN's PPO (low_level: ppo); None (no leaves) under PGPE
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,14 +61,17 @@ class EvoControl:
     schedule: Schedule
     ppo: ppo.PPO
     pgpe_cfg: pgpe.PGPEConfig
+    low: LowLevelPPO | None = None  # beta_NN's PPO, under low_level: ppo
 
     @classmethod
     def from_config(cls, cfg, bilevel: BiLevel | None = None) -> "EvoControl":
         """Builds the env and its controller (for a Brax env, seconds): evoctl.runtime.units_for keeps one per
         config in a process."""
         bl = build_bilevel(cfg) if bilevel is None else bilevel
-        return cls(cfg, bl, Schedule.from_config(cfg, bl.G, bl.episode_steps), ppo.PPO(cfg.ppo, HighLevelEnv(bl)),
-                   pgpe.PGPEConfig.from_es(cfg.es))
+        rho = ppo.PPO(cfg.ppo, HighLevelEnv(bl))
+        schedule = Schedule.from_config(cfg, bl.G, bl.episode_steps)
+        low = LowLevelPPO.build(cfg, bl, rho.policy(deterministic=True)) if schedule.low_ppo else None
+        return cls(cfg, bl, schedule, rho, pgpe.PGPEConfig.from_es(cfg.es), low)
 
     @property
     def num_params(self) -> int:
@@ -82,6 +91,10 @@ class EvoControl:
         else:
             flat = jnp.zeros((0,), jnp.float32)
         phase = PPO_PHASE if self.schedule.updates_per_section > 0 else DONE
+        rho = self.ppo.init(jax.random.fold_in(run_key, 1))
+        low = None
+        if self.low is not None:
+            low = self.low.init(jax.random.fold_in(run_key, 4), flat, self._frozen_rho(rho, self.schedule.alpha(0)))
         return EvoState(
             section=jnp.zeros((), jnp.int32),
             phase=jnp.asarray(phase, jnp.int32),
@@ -90,9 +103,10 @@ class EvoControl:
             beta_flat=flat,
             section_best=flat,
             section_best_fitness=jnp.asarray(-jnp.inf, jnp.float32),
-            ppo=self.ppo.init(jax.random.fold_in(run_key, 1)),
+            ppo=rho,
             pgpe=pgpe.init(flat, self.pgpe_cfg),
             run_key=run_key,
+            low_ppo=low,
         )
 
     def ppo_episode_starts(self, state: EvoState) -> tuple:
@@ -106,6 +120,21 @@ class EvoControl:
         starts = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state.ppo.env_state.carry), starts)
         new_ppo, metrics = self.ppo.update(state.ppo, BetaParams(state.beta_flat, state.alpha), starts)
         return state.replace(ppo=new_ppo, step=state.step + 1), metrics
+
+    def _frozen_rho(self, rho: ppo.PPOState, alpha: jax.Array):
+        """What beta_NN's PPO env takes as frozen data: rho's policy parameters and alpha."""
+        return self.ppo.policy_params(rho), alpha
+
+    def low_episode_starts(self, state: EvoState) -> tuple:
+        """`ppo_episode_starts` of beta_NN's PPO (low_level: ppo)."""
+        return tuple(jax.tree_util.tree_leaves(self.low.episode_starts(state.low_ppo)))
+
+    def low_level_update(self, state: EvoState, starts: tuple):
+        """One PPO update of beta_NN with rho frozen (low_level: ppo): (state, metrics)."""
+        treedef = jax.tree_util.tree_structure(state.low_ppo.env_state.carry)
+        starts = jax.tree_util.tree_unflatten(treedef, starts)
+        new_low, metrics = self.low.update(state.low_ppo, self._frozen_rho(state.ppo, state.alpha), starts)
+        return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
     def start_es(self, state: EvoState) -> EvoState:
         return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32))
@@ -157,7 +186,9 @@ class EvoControl:
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         """beta_NN takes the section's pick (when it evolved), then the next section starts (or the run is done).
         `evolved` and `done` are host booleans (static under jit)."""
-        if evolved:
+        if evolved and self.low is not None:
+            flat = self.low.beta_flat(state.low_ppo)
+        elif evolved:
             flat = state.section_best if self.cfg.es.pick == "best" else state.pgpe.center
         else:
             flat = state.beta_flat

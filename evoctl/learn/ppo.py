@@ -9,6 +9,10 @@ purpose:
 - The low-level controller's parameters `beta` are data passed through to `env.step`; EvoControl changes them
   between phases without recompiling.
 
+The same PPO trains the low level in the J.1 ablation (evoctl.learn.low_ppo): another env (one step = one
+low-level step), another network, no observation normaliser and no action clipping (`net`, `normalize_obs`,
+`clip_actions`); `beta` is then whatever that env's `step` takes as frozen data.
+
 Everything is pure and jit-able: `jax.jit(ppo.update)`, and `train` (init, then a `lax.scan` of `update`) vmaps
 over keys.
 """
@@ -173,11 +177,20 @@ def random_policy(params, obs, key):
 @dataclass(frozen=True, eq=False)
 class PPO:
     cfg: PPOConfig
-    env: HighLevelEnv
+    env: HighLevelEnv  # or any env with its reset / step / episode_keys / bilevel (control.bilevel.LowLevelEnv)
+    net: nn.Module | None = None  # `(mean, log_std, value) = net(obs)`; default: ActorCritic (F.1)
+    normalize_obs: bool = True  # running observation statistics (PureJaxRL's NormalizeVecObservation)
+    clip_actions: bool = True  # the env gets the sample clipped to [-1, 1] (PureJaxRL's ClipAction)
 
     @property
-    def network(self) -> ActorCritic:
-        return ActorCritic(self.env.action_size, self.cfg.hidden)
+    def network(self) -> nn.Module:
+        return self.net if self.net is not None else ActorCritic(self.env.action_size, self.cfg.hidden)
+
+    def _normalized(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return stats.normalize(obs) if self.normalize_obs else obs
+
+    def _tracked(self, stats: RunningStats, obs: jax.Array) -> RunningStats:
+        return stats.update(obs) if self.normalize_obs else stats
 
     @property
     def batch_size(self) -> int:
@@ -192,13 +205,14 @@ class PPO:
         return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(c.lr, eps=1e-5))
 
     # --- init ------------------------------------------------------------------------------------------------
-    def init(self, key: jax.Array) -> PPOState:
-        """Fresh parameters and num_envs freshly reset envs."""
+    def init(self, key: jax.Array, *reset_args) -> PPOState:
+        """Fresh parameters and num_envs freshly reset envs (`reset_args`: what the env's reset takes besides a key,
+        the same for every env)."""
         k_params, k_env, k_run = jax.random.split(key, 3)
         params = self.network.init(k_params, jnp.zeros((self.env.observation_size,), jnp.float32))
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
+        env_state = jax.vmap(lambda k: self.env.reset(k, *reset_args))(jax.random.split(k_env, self.cfg.num_envs))
         # As NormalizeVecObservation does at reset: the first observations already count.
-        obs_norm = RunningStats.create((self.env.observation_size,)).update(env_state.obs)
+        obs_norm = self._tracked(RunningStats.create((self.env.observation_size,)), env_state.obs)
         rew_norm = RewardNorm(RunningStats.create(), jnp.zeros((self.cfg.num_envs,), jnp.float32))
         return PPOState(
             params=params,
@@ -226,14 +240,14 @@ class PPO:
         def step(carry, xs):
             k, start = xs
             obs_norm, rew_norm, env_state = carry
-            obs = obs_norm.normalize(env_state.obs)
+            obs = self._normalized(obs_norm, env_state.obs)
             mean, log_std, value = net.apply(state.params, obs)
             action = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
             log_prob = gaussian_log_prob(action, mean, log_std)
             # PureJaxRL's ClipAction: the env gets the clipped action, the buffer keeps the sample.
-            env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0), beta, start)
+            env_state = step_env(env_state, jnp.clip(action, -1.0, 1.0) if self.clip_actions else action, beta, start)
             done = env_state.terminated | env_state.truncated
-            obs_norm = obs_norm.update(env_state.obs)
+            obs_norm = self._tracked(obs_norm, env_state.obs)
             reward = env_state.reward
             if c.normalize_reward:
                 reward, rew_norm = rew_norm.update(reward, done, c.gamma)
@@ -243,7 +257,7 @@ class PPO:
                 log_prob=log_prob,
                 value=value,
                 reward=reward,
-                final_obs=obs_norm.normalize(env_state.final_obs),
+                final_obs=self._normalized(obs_norm, env_state.final_obs),
                 terminated=env_state.terminated,
                 done=done,
                 returned_episode_return=env_state.returned_episode_return,
@@ -285,7 +299,7 @@ class PPO:
 
     # --- update ----------------------------------------------------------------------------------------------
     def update(self, state: PPOState, beta: BetaParams, starts=None):
-        """One rollout (num_steps x num_envs high-level steps), then update_epochs x num_minibatches PPO steps.
+        """One rollout (num_steps x num_envs env steps), then update_epochs x num_minibatches PPO steps.
         `starts`: `episode_starts(state)`, when it was computed apart. It is computed here otherwise, which learns the
         same bits; only a just-reset physics state's derived fields may differ in the last bits."""
         c = self.cfg
@@ -332,7 +346,7 @@ class PPO:
         metrics.update(
             returned_episode_return=mean_return,
             episodes=episodes,
-            env_steps=update_step * self.batch_size,  # high-level steps so far
+            env_steps=update_step * self.batch_size,  # env steps so far (high-level ones for rho)
             action_std=jnp.mean(jnp.exp(params["params"]["log_std"])),
         )
         state = state.replace(params=params, opt_state=opt_state, key=key, update_step=update_step)

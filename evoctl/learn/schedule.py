@@ -1,10 +1,15 @@
 """Algorithm 2's sizes and alpha schedule for one config: how many sections, PPO updates and ES generations a
 run has, and where a (section, phase, step) stands in it. Host arithmetic, except `alpha`, which is traceable.
 
-Section k (0-based) is a PPO phase of `updates_per_section` updates, then an ES phase of `generations`
-generations; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J.4 ablation). At alpha = 1 fitness
-cannot depend on beta_NN, so those generations are skipped (`evolves`). The non-EvoControl methods have one
-PPO-only section (`random`: no update at all) and alpha = 1 (no network).
+Section k (0-based) is a PPO phase of `updates_per_section` updates, then the low level's phase (`ES_PHASE`): an
+ES phase of `generations` generations or, under `low_level: ppo` (the J.1 ablation), `low_updates` PPO updates of
+beta_NN at 500 Hz; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J.4 ablation). At alpha = 1 the
+rollout cannot depend on beta_NN, so that phase's units are skipped (`evolves`). The non-EvoControl methods have
+one PPO-only section (`random`: no update at all) and alpha = 1 (no network).
+
+The low level's PPO gets J.1's budget, `low_ppo.total_steps` (default ppo.total_steps x G) low-level steps, spread
+over the sections that train beta_NN: K - 1 under linear annealing (1M x 16 / (1024 x 10 x 7) = 223 updates a
+section at the paper's sizes), K under none.
 """
 
 from __future__ import annotations
@@ -30,22 +35,45 @@ class Schedule:
     linear_anneal: bool
     steps_per_update: int  # low-level env steps one PPO update simulates
     steps_per_generation: int  # low-level env steps one ES generation simulates
+    low_updates: int = 0  # per section: PPO updates of beta_NN (low_level: ppo; generations is 0 then)
+    steps_per_low_update: int = 0  # low-level env steps one of those updates simulates
 
     @classmethod
     def from_config(cls, cfg, G: int, episode_steps: int) -> "Schedule":
         p, e = cfg.ppo, cfg.es
         evocontrol = cfg.method == "evocontrol"
+        low_ppo = evocontrol and cfg.low_level == "ppo"
         sections = e.sections if evocontrol else 1
         updates = 0 if cfg.method == "random" else max(p.total_steps // (p.num_envs * p.num_steps * sections), 1)
+        lp = cfg.low_ppo
+        low_batch = lp.num_envs * lp.num_steps
+        trained = sections - 1 if e.anneal == "linear" else sections  # sections at alpha < 1
+        low_total = lp.total_steps if lp.total_steps is not None else p.total_steps * G
         return cls(
             evocontrol=evocontrol,
             sections=sections,
             updates_per_section=updates,
-            generations=e.generations if evocontrol else 0,
+            generations=e.generations if evocontrol and not low_ppo else 0,
             linear_anneal=e.anneal == "linear",
             steps_per_update=p.num_envs * p.num_steps * G,
             steps_per_generation=e.pop_size * e.rollouts * episode_steps,
+            low_updates=max(low_total // (low_batch * max(trained, 1)), 1) if low_ppo else 0,
+            steps_per_low_update=low_batch,
         )
+
+    @property
+    def low_ppo(self) -> bool:
+        """Whether beta_NN is trained by PPO (the J.1 ablation) rather than PGPE."""
+        return self.low_updates > 0
+
+    @property
+    def low_units(self) -> int:
+        """Units of a section's low-level phase: ES generations, or beta_NN's PPO updates."""
+        return self.generations + self.low_updates
+
+    @property
+    def steps_per_low_unit(self) -> int:
+        return self.steps_per_low_update if self.low_ppo else self.steps_per_generation
 
     def alpha(self, k) -> jax.Array:
         """alpha_k as float32 (k an int or a traced int: the same arithmetic either way, so the same bits)."""
@@ -67,12 +95,12 @@ class Schedule:
         return self.alphas[-1]
 
     def evolves(self, section: int) -> bool:
-        """Whether section `section`'s ES phase runs its generations (alpha < 1: beta_NN matters)."""
-        return self.evocontrol and self.generations > 0 and self.alphas[section] < 1.0
+        """Whether section `section`'s low-level phase runs its units (alpha < 1: beta_NN matters)."""
+        return self.evocontrol and self.low_units > 0 and self.alphas[section] < 1.0
 
     @property
     def units_per_section(self) -> int:
-        return self.updates_per_section + self.generations
+        return self.updates_per_section + self.low_units
 
     @property
     def units_total(self) -> int:
@@ -84,18 +112,18 @@ class Schedule:
         return section * self.units_per_section + (self.updates_per_section if phase == ES_PHASE else 0) + step
 
     def env_steps_split(self, section: int, phase: int, step: int) -> tuple[int, int]:
-        """Low-level environment steps simulated up to (section, phase, step) by PPO updates and by ES generations;
-        skipped generations simulate none."""
+        """Low-level environment steps simulated up to (section, phase, step) by rho's PPO updates and by the low
+        level's units (ES generations, or beta_NN's PPO updates); skipped units simulate none."""
         if phase == DONE:
             section, phase, step = self.sections, PPO_PHASE, 0
         ppo_units = section * self.updates_per_section
-        es_units = sum(self.evolves(k) for k in range(section)) * self.generations
+        es_units = sum(self.evolves(k) for k in range(section)) * self.low_units
         if phase == PPO_PHASE:
             ppo_units += step
         else:
             ppo_units += self.updates_per_section
             es_units += step if self.evolves(section) else 0
-        return ppo_units * self.steps_per_update, es_units * self.steps_per_generation
+        return ppo_units * self.steps_per_update, es_units * self.steps_per_low_unit
 
     def env_steps(self, section: int, phase: int, step: int) -> int:
         """Low-level environment steps simulated up to (section, phase, step)."""

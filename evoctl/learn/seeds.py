@@ -30,6 +30,12 @@ class SeedBatch:
     def ppo_update(self, state: EvoState, starts: tuple):
         return jax.vmap(self.ec.ppo_update)(state, starts)
 
+    def low_episode_starts(self, state: EvoState) -> tuple:
+        return jax.vmap(self.ec.low_episode_starts)(state)
+
+    def low_level_update(self, state: EvoState, starts: tuple):
+        return jax.vmap(self.ec.low_level_update)(state, starts)
+
     def start_es(self, state: EvoState) -> EvoState:
         return jax.vmap(self.ec.start_es)(state)
 

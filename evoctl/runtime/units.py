@@ -1,7 +1,8 @@
 """EvoControl's pure functions (evoctl.learn.evocontrol) as the compiled units of one config.
 
 A unit is one jitted call: the initial state, a PPO update (two programs: the episode starts, then the update),
-a chunk of members' fitness, PGPE's tell, and the phase changes. Each named unit's lowered program goes through
+a chunk of members' fitness, PGPE's tell, beta_NN's PPO update (`low_level: ppo`, made like rho's), and the phase
+changes. Each named unit's lowered program goes through
 the program cache (evoctl.runtime.programs) and can compile in a background thread while earlier units run
 (evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
 handling many generations, evaluation and the tests all reuse what was compiled once.
@@ -36,6 +37,10 @@ class Units:
         self.ppo_episode_starts = self._unit("ppo_episode_starts", algo.ppo_episode_starts)
         self.ppo_step = self._unit("ppo_update", algo.ppo_update)
         self.ppo_update = Composed(self.ppo_episode_starts, self.ppo_step)  # (state) -> (state, metrics)
+        # beta_NN's PPO update (low_level: ppo), made the same way
+        self.low_episode_starts = self._unit("low_episode_starts", algo.low_episode_starts)
+        self.low_step = self._unit("low_level_update", algo.low_level_update)
+        self.low_level_update = Composed(self.low_episode_starts, self.low_step)  # (state) -> (state, metrics)
         self.evaluate_chunk = self._unit("evaluate_chunk", algo.chunk_fitness)
         self.tell = self._unit("tell", algo.tell)
         self.start_es = jax.jit(algo.start_es)
@@ -68,11 +73,13 @@ class Units:
         return jax.tree_util.tree_structure(self.state_shapes())
 
     # --- compiling ahead of time ------------------------------------------------------------------------------
-    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True) -> None:
+    def compile_in_background(self, init: bool = True, ppo: bool = True, evaluate: bool = True,
+                              low: bool = True) -> None:
         """Start compiling, in background threads, the units a process will run: the initial state (`init`: not for
         a resumed run), the PPO update (`ppo`: not where a learner actor runs it), a chunk's fitness (`evaluate`: not
-        where ES workers run it) and PGPE's tell. Each call then finds its unit compiled, or waits for it; the ES
-        units compile while the PPO phase runs."""
+        where ES workers run it) and PGPE's tell, or beta_NN's PPO update (`low`: not where a learner actor runs
+        it). Each call then finds its unit compiled, or waits for it; the low level's units compile while the PPO
+        phase runs."""
         schedule, state = self.ec.schedule, self.state_shapes
         started = self._background
         # In the order the loop needs them: lowering is serial (compile.LOWERING), XLA's compiles overlap.
@@ -81,6 +88,8 @@ class Units:
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
         if ppo and schedule.updates_per_section > 0:
             started.extend(self.ppo_update.compile_in_background(lambda: (state(),)))
+        if low and schedule.low_ppo:
+            started.extend(self.low_level_update.compile_in_background(lambda: (state(),)))
         if schedule.evocontrol and schedule.generations > 0:
             if evaluate:
                 def chunk_args():

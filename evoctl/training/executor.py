@@ -1,5 +1,6 @@
 """Where a run's heavy units run. The training loop (evoctl.training.run) drives the state machine and hands an
-executor the two kinds of work that scale: a generation's population fitness and a PPO update. Two executors
+executor the kinds of work that scale: a generation's population fitness, a PPO update of rho, and (`low_level:
+ppo`, the J.1 ablation) a PPO update of beta_NN. Two executors
 implement this protocol: `InProcessExecutor` below, and the Ray service (evoctl.service.driver.RayExecutor); the
 loop is the same code either way."""
 
@@ -13,7 +14,7 @@ import numpy as np
 from evoctl.learn.evocontrol import EvoState
 from evoctl.runtime.units import Units
 
-PPO_UNIT, EVALUATE_UNIT = "ppo", "evaluate"
+PPO_UNIT, EVALUATE_UNIT, LOW_PPO_UNIT = "ppo", "evaluate", "low_ppo"
 
 
 class Executor(Protocol):
@@ -26,6 +27,9 @@ class Executor(Protocol):
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         """`state` after one PPO update, and the update's metrics."""
 
+    def low_level_update(self, state: EvoState) -> tuple[EvoState, dict]:
+        """`state` after one PPO update of beta_NN (low_level: ppo), and the update's metrics."""
+
     def metrics(self) -> dict:
         """The executor's own numbers of the last generation (logged with its ES metrics)."""
 
@@ -36,7 +40,7 @@ class Executor(Protocol):
 class InProcessExecutor:
     """Everything in this process; a generation's inputs and fitness stay on the device."""
 
-    local_units = frozenset({PPO_UNIT, EVALUATE_UNIT})
+    local_units = frozenset({PPO_UNIT, EVALUATE_UNIT, LOW_PPO_UNIT})
 
     def __init__(self, units: Units):
         self.units = units
@@ -46,6 +50,9 @@ class InProcessExecutor:
 
     def ppo_update(self, state: EvoState) -> tuple[EvoState, dict]:
         return self.units.ppo_update(state)
+
+    def low_level_update(self, state: EvoState) -> tuple[EvoState, dict]:
+        return self.units.low_level_update(state)
 
     def metrics(self) -> dict:
         return {}

@@ -23,7 +23,7 @@ from evoctl.io.checkpoint import CheckpointError, CheckpointManager, load_checkp
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.seeds import seed_state, stack
-from evoctl.training.run import Run, logged_values, metrics_logger, scalars
+from evoctl.training.run import LOGGED_KINDS, Run, logged_values, metrics_logger, scalars
 
 
 def seed_dir(run_dir: Path, seed: int) -> Path:
@@ -117,7 +117,7 @@ class RunGroup(Run):
                 wall_time: float) -> dict:
         """Each seed's metrics in its own run directory; returns their mean over the seeds (for progress)."""
         per_seed = [scalars(seed_state(host_metrics, i)) for i in range(len(self.seeds))]
-        if kind in ("ppo", "es", "section"):
+        if kind in LOGGED_KINDS:
             for values, m in zip(per_seed, logger.loggers):
                 m.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
         shared = set.intersection(*(set(v) for v in per_seed)) if per_seed else set()

@@ -1,7 +1,7 @@
 """Stepping Algorithm 2's state machine: which unit runs next, decided on the host from the state's counters.
 
-Each `advance` runs one unit: a PPO update, an ES generation (fitness from the executor, then PGPE's tell), a phase
-change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
+Each `advance` runs one unit: a PPO update, an ES generation (fitness from the executor, then PGPE's tell) or,
+under `low_level: ppo`, a PPO update of beta_NN, a phase change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
 run is stopped and resumed between two of them, the states are the same bits.
 """
 
@@ -26,7 +26,8 @@ def counters(state: EvoState) -> tuple[int, int, int]:
 
 
 def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, int, int] | None = None):
-    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "es", "phase", "section", "done".
+    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "es", "low_ppo", "phase",
+    "section", "done".
     `at`: the state's (section, phase, step) where the caller has them already (a device read fewer)."""
     schedule = units.ec.schedule
     section, phase, step = counters(state) if at is None else at
@@ -37,7 +38,10 @@ def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, in
             state, metrics = executor.ppo_update(state)
             return state, "ppo", metrics
         return units.start_es(state), "phase", {}
-    if step < schedule.generations and schedule.evolves(section):
+    if step < schedule.low_units and schedule.evolves(section):
+        if schedule.low_ppo:
+            state, metrics = executor.low_level_update(state)
+            return state, "low_ppo", metrics
         fitness = executor.evaluate(state)
         state, metrics = units.tell(state, jnp.asarray(fitness, jnp.float32))
         return state, "es", metrics

@@ -118,8 +118,9 @@ def where_text(schedule: Schedule, info: dict) -> str:
     """`section 2/4 es 1/2 alpha 0.750`: where the run stands."""
     if info["phase"] == "done":
         return f"section {schedule.sections}/{schedule.sections} done alpha {info['alpha']:.3f}"
-    of = schedule.updates_per_section if info["phase"] == "ppo" else schedule.generations
-    return f"section {info['section'] + 1}/{schedule.sections} {info['phase']} {info['step']}/{of} " \
+    of = schedule.updates_per_section if info["phase"] == "ppo" else schedule.low_units
+    phase = "low_ppo" if info["phase"] == "es" and schedule.low_ppo else info["phase"]  # beta_NN's PPO phase
+    return f"section {info['section'] + 1}/{schedule.sections} {phase} {info['step']}/{of} " \
            f"alpha {info['alpha']:.3f}"
 
 

@@ -32,11 +32,14 @@ from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, read_progress
 from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
-from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
+from evoctl.training.executor import EVALUATE_UNIT, LOW_PPO_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import advance
 from evoctl.training.stop import Interrupted
 
 log = logging.getLogger(__name__)
+
+LOGGED_KINDS = ("ppo", "es", "low_ppo", "section")  # the units whose metrics are logged
+PPO_KINDS = ("ppo", "low_ppo")  # the units that are PPO updates (checked for divergence, checkpointed by ppo_every)
 
 
 class Diverged(Exception):
@@ -65,7 +68,7 @@ def logged_values(values: dict, info: dict, extra: dict, wall_time: float) -> di
 
 def metrics_logger(run_dir: Path, units_done: int) -> MetricsLogger:
     """A run directory's metrics, rows after `units_done` dropped (a resumed run logs them again)."""
-    return MetricsLogger(run_dir, truncate_after={"ppo": units_done, "es": units_done, "section": units_done})
+    return MetricsLogger(run_dir, truncate_after={kind: units_done for kind in LOGGED_KINDS})
 
 
 class Run:
@@ -129,7 +132,7 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        in_es = progress["phase"] == PHASE_NAMES[ES_PHASE]
+        in_es = progress["phase"] == PHASE_NAMES[ES_PHASE] and not self.ec.schedule.low_ppo  # fitness to score
         for cfg, manager, one in self._checkpoint_targets(host):
             meta = rundir.checkpoint_metadata(cfg, progress, runtime_info())
             score = float(one.section_best_fitness) if in_es else None
@@ -146,7 +149,7 @@ class Run:
             return True
         if kind == "es":
             return self.cfg.checkpoint.every == "generation"
-        if kind == "ppo":
+        if kind in PPO_KINDS:
             return info["step"] % self.cfg.checkpoint.ppo_every == 0
         return False
 
@@ -157,7 +160,7 @@ class Run:
     def _record(self, logger, kind: str, info: dict, host_metrics: dict, extra: dict, wall_time: float) -> dict:
         """Log a unit's metrics (PPO updates, generations and section ends); returns them as plain floats."""
         values = scalars(host_metrics)
-        if kind in ("ppo", "es", "section"):
+        if kind in LOGGED_KINDS:
             logger.log(kind, info["units_done"], logged_values(values, info, extra, wall_time))
         return values
 
@@ -166,7 +169,7 @@ class Run:
         """Whose PPO state is not finite ("" for the run's own; `finite`: the update's flag), or None."""
         return None if bool(np.all(finite)) else ""
 
-    def _check_finite(self, host_metrics: dict, at: tuple[int, int, int]) -> None:
+    def _check_finite(self, host_metrics: dict, at: tuple[int, int, int], kind: str = "ppo") -> None:
         """Raise `Diverged` when the PPO update that started at `at` = (section, phase, step) flagged a non-finite
         loss, gradient or parameter (its metric `finite`, read with the others: no extra device read)."""
         finite = host_metrics.pop("finite", None)
@@ -178,8 +181,9 @@ class Run:
         section, _, step = at
         unit = schedule.units_done(*at) + 1
         kept = f" ({self.last_checkpoint.name})" if self.last_checkpoint else ""
-        raise Diverged(f"{self.dir}: training diverged: non-finite PPO loss, gradient or parameters{whose} in the "
-                       f"update at section {section + 1}/{schedule.sections} ppo step {step} (unit {unit}/"
+        which = "beta_NN's PPO" if kind == "low_ppo" else "PPO"
+        raise Diverged(f"{self.dir}: training diverged: non-finite {which} loss, gradient or parameters{whose} in the "
+                       f"update at section {section + 1}/{schedule.sections} {kind} step {step} (unit {unit}/"
                        f"{schedule.units_total}); it is not checkpointed: the newest checkpoint{kept} is the last "
                        f"finite state")
 
@@ -197,7 +201,8 @@ class Run:
         executor = InProcessExecutor(self.units) if executor is None else executor
         # This process's units compile in the background: the ES ones while the PPO phase runs.
         local = executor.local_units
-        self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local)
+        self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local,
+                                         low=LOW_PPO_UNIT in local)
         try:
             state = self._train(state, executor, progress, should_stop)
         except Interrupted:
@@ -234,8 +239,8 @@ class Run:
                 # One transfer a unit for the counters and the metrics together.
                 info, host_metrics = read_progress(self.ec.schedule, state, unit_metrics)
                 host_metrics = dict(host_metrics)
-                if kind == "ppo":
-                    self._check_finite(host_metrics, at)
+                if kind in PPO_KINDS:
+                    self._check_finite(host_metrics, at, kind)
                 extra = executor.metrics() if kind == "es" else {}
                 values = self._record(metrics, kind, info, host_metrics, extra, wall())
                 if self._should_checkpoint(info, kind):
