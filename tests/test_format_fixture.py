@@ -29,7 +29,8 @@ EXPECTED = json.loads((FIXTURE / "expected.json").read_text())
 CKPT = FIXTURE / EXPECTED["checkpoint"]
 # Keys of today's config that the fixture's config lacks, each added after it was written with a default that
 # keeps what the fixture's run did (else add a migration to config.MIGRATIONS that writes the old value).
-ADDED_SINCE_FIXTURE: set[str] = set()
+# low_level (default pgpe) and its low_ppo settings, which only low_level: ppo reads (appendix J.1).
+ADDED_SINCE_FIXTURE: set[str] = {"low_level"} | {f"low_ppo.{k}" for k in config.LowLevelPPOConfig.model_fields}
 
 
 def run_dir_of(tmp_path: Path, ckpt: Path = CKPT) -> Path:

@@ -20,8 +20,12 @@ low_ppo:
   num_minibatches: 2
   update_epochs: 2
   hidden: 32
-es:
+es:  # tiny.yaml's (only sections and hidden matter here): rho's PPO programs are then tiny.yaml's
   sections: 4
+  generations: 2
+  pop_size: 8
+  rollouts: 2
   hidden: 16
+  chunk: 4
 eval:
   episodes: 8

@@ -27,6 +27,7 @@ from evoctl.eval.cache import RunEval
 from evoctl.eval.stats import normalized_score
 from evoctl.eval.tables import Group, fmt, kp_slug, kp_text, table_title
 from evoctl.io.metrics import MetricsError, read_metrics
+from evoctl.learn.schedule import Schedule
 
 log = logging.getLogger(__name__)
 
@@ -38,12 +39,14 @@ def learning_curve(run_dir: Path, cfg) -> tuple[np.ndarray, np.ndarray]:
     """(rho steps, training return) per PPO update, from the ppo rows of metrics.parquet.
 
     rho steps after an update = PPO updates so far * num_envs * num_steps; for evocontrol a ppo row's step
-    (units done) also counts the ES generations of earlier sections, which are subtracted. Updates in which no
-    episode ended (their `returned_episode_return` is a placeholder 0) are dropped."""
+    (units done) also counts the low level's units (ES generations, or beta_NN's PPO updates) of earlier sections,
+    which are subtracted. Updates in which no episode ended (their `returned_episode_return` is a placeholder 0) are
+    dropped."""
     rows: dict[int, dict[str, float]] = {}
     for r in read_metrics(run_dir, kind="ppo"):
         rows.setdefault(int(r["step"]), {})[r["name"]] = r["value"]
-    gens = cfg.es.generations if cfg.method == "evocontrol" else 0
+    # the low level's units of a section: ES generations, or beta_NN's PPO updates (low_level: ppo)
+    gens = Schedule.from_config(cfg, cfg.control.G, cfg.control.episode_steps).low_units
     per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
     xs, ys = [], []
     for step in sorted(rows):

@@ -85,16 +85,17 @@ class EvoControl:
     # --- the state machine's transitions ----------------------------------------------------------------------
     def init(self, seed=None) -> EvoState:
         """The state before any unit, for training seed `seed` (default: the config's; a traced int is fine)."""
+        state = self.init_rho(seed)
+        return state if self.low is None else self.add_low_level(state)
+
+    def init_rho(self, seed=None) -> EvoState:
+        """`init` but beta_NN's PPO state (low_level: ppo; `add_low_level` adds it): the PGPE run's initial state."""
         run_key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
         if self.bilevel.beta is not None:
             flat = self.bilevel.beta.init_flat(jax.random.fold_in(run_key, 2))
         else:
             flat = jnp.zeros((0,), jnp.float32)
         phase = PPO_PHASE if self.schedule.updates_per_section > 0 else DONE
-        rho = self.ppo.init(jax.random.fold_in(run_key, 1))
-        low = None
-        if self.low is not None:
-            low = self.low.init(jax.random.fold_in(run_key, 4), flat, self._frozen_rho(rho, self.schedule.alpha(0)))
         return EvoState(
             section=jnp.zeros((), jnp.int32),
             phase=jnp.asarray(phase, jnp.int32),
@@ -103,11 +104,16 @@ class EvoControl:
             beta_flat=flat,
             section_best=flat,
             section_best_fitness=jnp.asarray(-jnp.inf, jnp.float32),
-            ppo=rho,
+            ppo=self.ppo.init(jax.random.fold_in(run_key, 1)),
             pgpe=pgpe.init(flat, self.pgpe_cfg),
             run_key=run_key,
-            low_ppo=low,
         )
+
+    def add_low_level(self, state: EvoState) -> EvoState:
+        """`state` (from `init_rho`) with beta_NN's PPO state: its actor is the state's beta_NN, its envs reset with
+        rho's initial policy."""
+        key = jax.random.fold_in(state.run_key, 4)
+        return state.replace(low_ppo=self.low.init(key, state.beta_flat, self._frozen_rho(state.ppo, state.alpha)))
 
     def ppo_episode_starts(self, state: EvoState) -> tuple:
         """Where each of PPO's envs goes on if its episode ends during the next update's rollout, as the flat
@@ -125,15 +131,11 @@ class EvoControl:
         """What beta_NN's PPO env takes as frozen data: rho's policy parameters and alpha."""
         return self.ppo.policy_params(rho), alpha
 
-    def low_episode_starts(self, state: EvoState) -> tuple:
-        """`ppo_episode_starts` of beta_NN's PPO (low_level: ppo)."""
-        return tuple(jax.tree_util.tree_leaves(self.low.episode_starts(state.low_ppo)))
-
-    def low_level_update(self, state: EvoState, starts: tuple):
-        """One PPO update of beta_NN with rho frozen (low_level: ppo): (state, metrics)."""
-        treedef = jax.tree_util.tree_structure(state.low_ppo.env_state.carry)
-        starts = jax.tree_util.tree_unflatten(treedef, starts)
-        new_low, metrics = self.low.update(state.low_ppo, self._frozen_rho(state.ppo, state.alpha), starts)
+    def low_level_update(self, state: EvoState):
+        """One PPO update of beta_NN with rho frozen (low_level: ppo): (state, metrics). Its episode starts are
+        computed inside: unlike rho's update (a reset beside a nested scan), that compiles no slower than the update
+        alone, and a separate program would compile as long again."""
+        new_low, metrics = self.low.update(state.low_ppo, self._frozen_rho(state.ppo, state.alpha))
         return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
     def start_es(self, state: EvoState) -> EvoState:

@@ -78,9 +78,6 @@ class LowLevelPPO:
         """The actor's beta_NN as the flat vector the rollouts use (BetaNet.unravel's inverse)."""
         return ravel_pytree({"params": state.params["params"]["beta"]})[0]
 
-    def update(self, state: ppo.PPOState, frozen, starts):
-        """One PPO update of beta_NN (rho frozen): (state, metrics)."""
-        return self.ppo.update(state, frozen, starts)
-
-    def episode_starts(self, state: ppo.PPOState):
-        return self.ppo.episode_starts(state)
+    def update(self, state: ppo.PPOState, frozen):
+        """One PPO update of beta_NN (rho frozen; `frozen` = (rho_params, alpha)): (state, metrics)."""
+        return self.ppo.update(state, frozen)

@@ -24,17 +24,20 @@ class SeedBatch:
     def init(self) -> EvoState:
         return jax.vmap(self.ec.init)(jnp.asarray(self.seeds, jnp.int32))
 
+    def init_rho(self) -> EvoState:
+        return jax.vmap(self.ec.init_rho)(jnp.asarray(self.seeds, jnp.int32))
+
+    def add_low_level(self, state: EvoState) -> EvoState:
+        return jax.vmap(self.ec.add_low_level)(state)
+
     def ppo_episode_starts(self, state: EvoState) -> tuple:
         return jax.vmap(self.ec.ppo_episode_starts)(state)
 
     def ppo_update(self, state: EvoState, starts: tuple):
         return jax.vmap(self.ec.ppo_update)(state, starts)
 
-    def low_episode_starts(self, state: EvoState) -> tuple:
-        return jax.vmap(self.ec.low_episode_starts)(state)
-
-    def low_level_update(self, state: EvoState, starts: tuple):
-        return jax.vmap(self.ec.low_level_update)(state, starts)
+    def low_level_update(self, state: EvoState):
+        return jax.vmap(self.ec.low_level_update)(state)
 
     def start_es(self, state: EvoState) -> EvoState:
         return jax.vmap(self.ec.start_es)(state)

@@ -190,6 +190,20 @@ class BackgroundCompiled:
         return getattr(self.jitted, name)
 
 
+class Chained:
+    """`second(first(*args))` as one unit of work, made of two compiled units that keep their own programs."""
+
+    def __init__(self, first: BackgroundCompiled, second: BackgroundCompiled):
+        self.first, self.second = first, second
+
+    def __call__(self, *args):
+        return self.second(self.first(*args))
+
+    def compile_in_background(self, abstract_args: Callable[[], tuple]) -> list[Future]:
+        return [self.first.compile_in_background(abstract_args),
+                self.second.compile_in_background(lambda: (jax.eval_shape(self.first.jitted, *abstract_args()),))]
+
+
 class Composed:
     """`second(*args, first(*args))` as one unit of work, made of two compiled units that compile side by side and
     keep their own programs: for an input that is cheap to compute apart and costly to compile inside the unit

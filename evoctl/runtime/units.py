@@ -1,7 +1,7 @@
 """EvoControl's pure functions (evoctl.learn.evocontrol) as the compiled units of one config.
 
 A unit is one jitted call: the initial state, a PPO update (two programs: the episode starts, then the update),
-a chunk of members' fitness, PGPE's tell, beta_NN's PPO update (`low_level: ppo`, made like rho's), and the phase
+a chunk of members' fitness, PGPE's tell, beta_NN's PPO update (`low_level: ppo`: one program), and the phase
 changes. Each named unit's lowered program goes through
 the program cache (evoctl.runtime.programs) and can compile in a background thread while earlier units run
 (evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
@@ -24,7 +24,7 @@ import numpy as np
 from evoctl.config import RESULT_FREE
 from evoctl.learn.evocontrol import EvoControl, EvoState
 from evoctl.learn.seeds import SeedBatch
-from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Composed, Once
+from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Chained, Composed, Once
 
 
 class Units:
@@ -33,14 +33,14 @@ class Units:
         self.seeds = None if ec.cfg.seeds is None else tuple(ec.cfg.seeds)
         algo = ec if self.seeds is None else SeedBatch(ec, self.seeds)  # the same transitions, one or many seeds
         self.state_shapes = Once(lambda: jax.eval_shape(algo.init))  # the state's structure, traced once
-        self.init = self._unit("init", algo.init)
-        self.ppo_episode_starts = self._unit("ppo_episode_starts", algo.ppo_episode_starts)
-        self.ppo_step = self._unit("ppo_update", algo.ppo_update)
-        self.ppo_update = Composed(self.ppo_episode_starts, self.ppo_step)  # (state) -> (state, metrics)
-        # beta_NN's PPO update (low_level: ppo), made the same way
-        self.low_episode_starts = self._unit("low_episode_starts", algo.low_episode_starts)
-        self.low_step = self._unit("low_level_update", algo.low_level_update)
-        self.low_level_update = Composed(self.low_episode_starts, self.low_step)  # (state) -> (state, metrics)
+        # rho's units run on the state without beta_NN's PPO state (low_level: ppo): the PGPE run's programs
+        self.init = self._rho_unit("init", algo.init_rho)
+        if ec.low is not None:
+            self.init = Chained(self.init, self._unit("low_level_init", algo.add_low_level))
+        self.ppo_episode_starts = self._rho_unit("ppo_episode_starts", algo.ppo_episode_starts)
+        self.ppo_step = self._rho_unit("ppo_update", algo.ppo_update)
+        self.ppo_update = _RhoOnly(Composed(self.ppo_episode_starts, self.ppo_step))  # (state) -> (state, metrics)
+        self.low_level_update = self._unit("low_level_update", algo.low_level_update)  # beta_NN's (low_level: ppo)
         self.evaluate_chunk = self._unit("evaluate_chunk", algo.chunk_fitness)
         self.tell = self._unit("tell", algo.tell)
         self.start_es = jax.jit(algo.start_es)
@@ -58,6 +58,11 @@ class Units:
         """A compiled unit whose lowered program is cached on disk under its name and this config."""
         return BackgroundCompiled(jax.jit(fn), name, self.program_key, self._state_treedef)
 
+    def _rho_unit(self, name: str, fn) -> BackgroundCompiled:
+        """A unit of rho's that runs on the state without beta_NN's PPO state: cached under `rho_program_key`."""
+        rho_state = lambda: jax.tree_util.tree_structure(self.state_shapes().replace(low_ppo=None))
+        return BackgroundCompiled(jax.jit(fn), name, self.rho_program_key, rho_state)
+
     def program_key(self) -> str:
         """Everything traced into the units: the config (its service, checkpoint and eval settings are not traced, so
         a run resumed with other workers or checkpoint settings finds its programs), from which `build_bilevel` makes
@@ -67,6 +72,14 @@ class Units:
             data.pop(untraced)
         bl = self.ec.bilevel
         data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
+        return json.dumps(data, sort_keys=True)
+
+    def rho_program_key(self) -> str:
+        """`program_key` of rho's units: they never see beta_NN's PPO (`_RhoOnly`, `init_rho`), so its settings are
+        left out and a `low_level: ppo` run finds the PGPE run's programs of the same sizes."""
+        data = json.loads(self.program_key())
+        for low in ("low_level", "low_ppo"):
+            data.pop(low)
         return json.dumps(data, sort_keys=True)
 
     def _state_treedef(self):
@@ -84,12 +97,13 @@ class Units:
         started = self._background
         # In the order the loop needs them: lowering is serial (compile.LOWERING), XLA's compiles overlap.
         if init:
-            started.append(self.init.compile_in_background(lambda: ()))
+            compiles = self.init.compile_in_background(lambda: ())
+            started.extend(compiles if isinstance(compiles, list) else [compiles])
             started.append(LOWERING.submit(state))  # the initial state's structure (also when its program is stored)
         if ppo and schedule.updates_per_section > 0:
             started.extend(self.ppo_update.compile_in_background(lambda: (state(),)))
         if low and schedule.low_ppo:
-            started.extend(self.low_level_update.compile_in_background(lambda: (state(),)))
+            started.append(self.low_level_update.compile_in_background(lambda: (state(),)))
         if schedule.evocontrol and schedule.generations > 0:
             if evaluate:
                 def chunk_args():
@@ -137,6 +151,21 @@ class Units:
             )
             out.append(fit if n == chunk else fit[..., :n])
         return out
+
+
+class _RhoOnly:
+    """rho's PPO update run on the state without beta_NN's PPO state (`low_level: ppo`), which it neither reads nor
+    changes: its program is then the PGPE run's of the same sizes, and JAX's compilation cache serves both."""
+
+    def __init__(self, update: Composed):
+        self.update = update
+
+    def __call__(self, state: EvoState):
+        new_state, metrics = self.update(state.replace(low_ppo=None))
+        return new_state.replace(low_ppo=state.low_ppo), metrics
+
+    def compile_in_background(self, abstract_args):
+        return self.update.compile_in_background(lambda: tuple(a.replace(low_ppo=None) for a in abstract_args()))
 
 
 _UNITS: OrderedDict[str, Units] = OrderedDict()

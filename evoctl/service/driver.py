@@ -28,7 +28,7 @@ from evoctl.runtime.units import units_for
 from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
-from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT
+from evoctl.training.executor import EVALUATE_UNIT, LOW_PPO_UNIT, PPO_UNIT
 
 
 def resolve_address(cfg, address: str | None = None) -> str | None:
@@ -121,13 +121,15 @@ def connect(cfg, address: str | None = None) -> bool:
 
 
 class RayExecutor:
-    """ES generations on the worker pool; PPO updates on the learner actor (without one, in the driver)."""
+    """ES generations on the worker pool; PPO updates (rho's, and beta_NN's under `low_level: ppo`) on the learner
+    actor (without one, in the driver). A run without ES generations (`low_level: ppo`) starts no pool."""
 
-    def __init__(self, pool: ESWorkerPool, learner: RemoteLearner | None = None, owns_ray: bool = False):
+    def __init__(self, pool: ESWorkerPool | None, learner: RemoteLearner | None = None, owns_ray: bool = False,
+                 cfg=None):
         self.pool = pool
         self.learner = learner
-        self.units = units_for(pool.cfg)
-        self.local_units = frozenset() if learner is not None else frozenset({PPO_UNIT})
+        self.units = units_for(pool.cfg if cfg is None else cfg)
+        self.local_units = frozenset() if learner is not None else frozenset({PPO_UNIT, LOW_PPO_UNIT})
         assert EVALUATE_UNIT not in self.local_units
         self._owns_ray = owns_ray
 
@@ -137,8 +139,8 @@ class RayExecutor:
         `service.workers`) and the learner; both start compiling at once, in their own processes."""
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
-        pool = ESWorkerPool(cfg, workers)
-        return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray)
+        pool = ESWorkerPool(cfg, workers) if units_for(cfg).ec.schedule.generations > 0 else None
+        return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray, cfg)
 
     def evaluate(self, state):
         return self.pool.evaluate(self.units.es_inputs(state))
@@ -146,11 +148,15 @@ class RayExecutor:
     def ppo_update(self, state):
         return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)
 
+    def low_level_update(self, state):
+        return self.learner.update(state, low=True) if self.learner is not None else self.units.low_level_update(state)
+
     def metrics(self) -> dict:
-        return self.pool.metrics()
+        return self.pool.metrics() if self.pool is not None else {}
 
     def close(self) -> None:
-        self.pool.close()
+        if self.pool is not None:
+            self.pool.close()
         if self.learner is not None:
             self.learner.close()
         if self._owns_ray:

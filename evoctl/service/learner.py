@@ -1,5 +1,6 @@
 """The PPO learner: an actor that runs the PPO phase's updates (`Units.ppo_update`, the very unit the in-process
-run calls) on the state it is sent, and sends the new state back. It holds nothing between calls, so it
+run calls), and under `low_level: ppo` beta_NN's (`Units.low_level_update`), on the state it is sent, and sends
+the new state back. It holds nothing between calls, so it
 can be restarted, or the call retried, with the same bits; on a GPU cluster it is where the GPU work of PPO runs
 while the driver stays on a CPU.
 
@@ -30,24 +31,31 @@ class PPOLearner:
     def __init__(self, cfg):
         self.units = units_for(cfg)
         # Compile now, from shapes (or load the stored program): a learner that answers is ready to update.
-        for compiled in self.units.ppo_update.compile_in_background(lambda: (self.units.state_shapes(),)):
+        shapes = lambda: (self.units.state_shapes(),)
+        compiles = self.units.ppo_update.compile_in_background(shapes)
+        if self.units.ec.schedule.low_ppo:
+            compiles.append(self.units.low_level_update.compile_in_background(shapes))
+        for compiled in compiles:
             compiled.result()
 
-    def update(self, state):
-        """(state, metrics) after one PPO update; numpy in, numpy out (no jax.Array crosses the object store)."""
-        new_state, metrics = self.units.ppo_update(jax.device_put(state))
+    def update(self, state, low: bool = False):
+        """(state, metrics) after one PPO update, of rho or (`low`) of beta_NN; numpy in, numpy out (no jax.Array
+        crosses the object store)."""
+        unit = self.units.low_level_update if low else self.units.ppo_update
+        new_state, metrics = unit(jax.device_put(state))
         return jax.device_get((new_state, metrics))
 
 
 class RemoteLearner:
-    """The driver's side: `update(state) -> (state, metrics)`, as `Units.ppo_update`."""
+    """The driver's side: `update(state, low) -> (state, metrics)`, as `Units.ppo_update` (`Units.low_level_update`
+    with `low`)."""
 
     def __init__(self, cfg, gpu: bool):
         self.timeout_s = cfg.service.worker_timeout_s
         self.actor = PPOLearner.options(**learner_options(gpu)).remote(cfg)
 
-    def update(self, state: EvoState):
-        ref = self.actor.update.remote(jax.device_get(state))
+    def update(self, state: EvoState, low: bool = False):
+        ref = self.actor.update.remote(jax.device_get(state), low)
         try:
             new_state, metrics = ray.get(ref, timeout=self.timeout_s)
         except ray.exceptions.GetTimeoutError:
