@@ -50,7 +50,8 @@ def test_low_level_ppo_with_a_baseline_method_is_a_config_error(capsys):
     assert str(err.value).startswith("low_level: ppo trains evocontrol's beta_NN; method pd_position")
     assert main(["config", TINY, "--set", "method=torque_hf"]) == 2
     out = capsys.readouterr()
-    assert out.err.count("\n") == 1 and out.err.startswith("evoctl: error: low_level: ppo trains") and "Traceback" not in out.err
+    assert out.err.count("\n") == 1 and "Traceback" not in out.err
+    assert out.err.startswith("evoctl: error: low_level: ppo trains evocontrol's beta_NN; method torque_hf")
 
 
 def test_ppo_trains_beta_nn_and_the_rollouts_use_it(units, reference):

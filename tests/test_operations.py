@@ -139,7 +139,7 @@ def test_config_errors_are_all_listed_and_a_typo_gets_the_nearest_key(capsys):
         "evoctl: error: control.G: Input should be greater than 0",
         "evoctl: error: ppo.lr: Input should be a valid number, unable to parse string as a number",
         "evoctl: error: es.popsize: unknown key (did you mean es.pop_size?)",
-        "evoctl: error: num_envs: unknown key (did you mean ppo.num_envs?)",
+        "evoctl: error: num_envs: unknown key (did you mean ppo.num_envs or low_ppo.num_envs?)",
     ]
     with pytest.raises(ConfigError, match=r"^ppp: unknown key \(did you mean ppo\?\)$"):
         load_config(None, ["ppp.lr=1"])

@@ -63,10 +63,6 @@ class LowLevelPPO:
         env = LowLevelEnv(bilevel, rho_policy)
         return cls(ppo.PPO(cfg.low_ppo, env, net, normalize_obs=False, clip_actions=False), beta)
 
-    @property
-    def steps_per_update(self) -> int:
-        return self.ppo.batch_size
-
     def init(self, key: jax.Array, beta_flat: jax.Array, frozen) -> ppo.PPOState:
         """PPO's state with beta_NN's parameters `beta_flat` as the actor; `frozen` = (rho_params, alpha)."""
         state = self.ppo.init(key, frozen)

@@ -1,8 +1,9 @@
 """Stepping Algorithm 2's state machine: which unit runs next, decided on the host from the state's counters.
 
 Each `advance` runs one unit: a PPO update, an ES generation (fitness from the executor, then PGPE's tell) or,
-under `low_level: ppo`, a PPO update of beta_NN, a phase change or a section end. The units are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the
-run is stopped and resumed between two of them, the states are the same bits.
+under `low_level: ppo`, a PPO update of beta_NN, a phase change or a section end. The units are pure
+(evoctl.learn.evocontrol), so whatever runs them, and however often the run is stopped and resumed between two of
+them, the states are the same bits.
 """
 
 from __future__ import annotations
