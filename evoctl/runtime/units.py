@@ -2,9 +2,8 @@
 
 A unit is one jitted call: the initial state, a PPO update (two programs: the episode starts, then the update),
 a chunk of members' fitness, PGPE's tell, beta_NN's PPO update (`low_level: ppo`: one program), and the phase
-changes. Each named unit's lowered program goes through
-the program cache (evoctl.runtime.programs) and can compile in a background thread while earlier units run
-(evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
+changes. Each named unit's lowered program goes through the program cache (evoctl.runtime.programs) and can compile
+in a background thread while earlier units run (evoctl.runtime.compile). One `Units` per distinct config in a process (`units_for`): a resumed run, a worker
 handling many generations, evaluation and the tests all reuse what was compiled once.
 
 A config with `seeds` gets the units of all its seeds at once (evoctl.learn.seeds.SeedBatch): every state, input
