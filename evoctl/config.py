@@ -13,10 +13,11 @@ import json
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 
 METHODS = (
     "evocontrol",
@@ -146,15 +147,29 @@ class LowLevelPPOConfig(PPOConfig):
     hidden: int = Field(256, gt=0, description="width of the critic's 2-layer tanh trunk (the actor is beta_NN)")
 
 
-class ESConfig(_Strict):
-    sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
-    generations: int = Field(8, gt=0, description="PGPE generations per section")
-    pop_size: int = Field(512, gt=0, description="PGPE population (antithetic pairs: even)")
-    rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
+def _even(v: int) -> int:
+    if v % 2:
+        raise ValueError("must be even (antithetic pairs)")
+    return v
+
+
+EvenPopulation = Annotated[int, AfterValidator(_even)]  # a PGPE population: antithetic pairs
+
+
+class PGPESearch(_Strict):
+    """PGPE's search settings (the paper's EvoJAX values), the same for beta_NN's ES (`es`) and rho's (`rho_es`)."""
+
     center_lr: float = Field(0.05, gt=0, description="Adam's learning rate for the search centre")
     std_lr: float = Field(0.1, ge=0, description="learning rate of the search std")
     init_std: float = Field(0.1, gt=0, description="the search std at the start")
     std_max_change: float = Field(0.2, ge=0, description="largest relative change of the std per generation")
+
+
+class ESConfig(PGPESearch):
+    sections: int = Field(8, gt=0, description="K: PPO/ES sections per run")
+    generations: int = Field(8, gt=0, description="PGPE generations per section")
+    pop_size: EvenPopulation = Field(512, gt=0, description="PGPE population (antithetic pairs: even)")
+    rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
     anneal: Literal["linear", "none"] = Field(
         "linear", description="alpha schedule: linear (alpha_k = 1 - k/K) or none (alpha = 0, the J.4 ablation)")
     pick: Literal["best", "center"] = Field(
@@ -162,13 +177,6 @@ class ESConfig(_Strict):
         "EvoJAX's best_params the paper used, or `best`, the best noisy member of the section's generations")
     hidden: int = Field(256, gt=0, description="width of beta_NN's 3 tanh layers")
     chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible); one call per generation on a GPU, smaller on CPU")
-
-    @field_validator("pop_size")
-    @classmethod
-    def _even(cls, v):
-        if v % 2:
-            raise ValueError("must be even (antithetic pairs)")
-        return v
 
 
 def workers_setting(value, field: str = "service.workers"):
@@ -179,6 +187,15 @@ def workers_setting(value, field: str = "service.workers"):
     if n < 1:
         raise ConfigError(f"{field}: expected a positive number or 'auto', got {value!r}")
     return n
+
+
+class RhoESConfig(PGPESearch):
+    """PGPE of the high-level policy rho (`high_level: pgpe`, appendix J.8): its sizes and search settings."""
+
+    generations: int = Field(8, gt=0, description="rho's PGPE generations per section (with es.sections: K x this)")
+    pop_size: EvenPopulation = Field(256, gt=0, description="rho's PGPE population (antithetic pairs: even)")
+    rollouts: int = Field(1, gt=0, description="episodes per member; fitness is their mean return")
+    chunk: int = Field(512, gt=0, description="members evaluated per compiled call (fixed shape => reproducible)")
 
 
 class ServiceConfig(_Strict):
@@ -213,6 +230,13 @@ class EvalConfig(_Strict):
     final_alpha: Literal["section", "zero"] = Field(
         "section", description="the evaluated controller's alpha: the last section's (1/K, what it was evolved at) "
         "or 0 (Algorithm 2's final alpha <- 1 - K/K: beta_NN alone); both come from the same trained state")
+    every: int = Field(
+        4, ge=0, description="learning curve (Figures 3-12): evaluate the policy being trained, rho acting with its "
+        "mode, after every this many PPO updates (counted over the run), at the start, at the end and after each "
+        "section that evolved beta_NN; recorded as metrics kind `eval`; 0 = off. Never changes the training")
+    curve_episodes: int = Field(
+        16, gt=0, description="learning curve: episodes of each evaluation during training (keys split from "
+        "eval.seed: the same episodes at every point and in every run)")
 
 
 class Config(_Strict):
@@ -225,6 +249,15 @@ class Config(_Strict):
     low_level: Literal["pgpe", "ppo"] = Field(
         "pgpe", description="what trains evocontrol's beta_NN: pgpe (neuroevolution, Algorithm 2) or ppo (the J.1 "
         "ablation: PPO at 500 Hz, settings in low_ppo)")
+    high_level: Literal["ppo", "pgpe"] = Field(
+        "ppo", description="how rho is trained: PPO (the paper), or PGPE over rho's actor network (the J.8 "
+        "ablation; sizes in rho_es; ppo.* then sets only the network's width)")
+    budget: Literal["rho_steps", "low_level_steps", "sequential_steps"] = Field(
+        "rho_steps", description="a baseline's training budget: ppo.total_steps rho steps (the paper's main "
+        "results), or as many low-level env steps (J.3.1) or sequential ones (J.3.2) as an EvoControl run of "
+        "budget_pop_size members with this config's es sizes and ppo.total_steps (docs/algorithm.md)")
+    budget_pop_size: int | None = Field(
+        None, gt=0, description="the es.pop_size of the EvoControl run a `budget` other than rho_steps matches")
     seed: int = Field(0, description="training seed")
     seeds: list[int] | None = Field(None, description="train these seeds together in one run (replaces seed)")
     env_options: EnvOptions = Field(EnvOptions(), description="options of one environment")
@@ -232,6 +265,7 @@ class Config(_Strict):
     ppo: PPOConfig = Field(PPOConfig(), description="PPO, the high-level policy rho")
     es: ESConfig = Field(ESConfig(), description="EvoControl's sections and PGPE, the low-level network beta_NN")
     low_ppo: LowLevelPPOConfig = Field(LowLevelPPOConfig(), description="PPO of beta_NN at 500 Hz (low_level: ppo)")
+    rho_es: RhoESConfig = Field(RhoESConfig(), description="PGPE of rho, with high_level: pgpe (appendix J.8)")
     service: ServiceConfig = Field(ServiceConfig(), description="where the work runs (Ray); never changes results")
     checkpoint: CheckpointConfig = Field(CheckpointConfig(), description="checkpoint cadence; never changes results")
     eval: EvalConfig = Field(EvalConfig(), description="evoctl eval's defaults")
@@ -255,6 +289,24 @@ class Config(_Strict):
                 raise ValueError(f"each seed once, got {v}")
         return v
 
+    @model_validator(mode="after")
+    def _budget_and_high_level(self):
+        # Each rule names the key at fault (pydantic reports a model validator's error at `config`).
+        if self.budget != "rho_steps":
+            if self.method == "evocontrol":
+                raise ValueError("budget: a budget rule sets a baseline's steps; EvoControl's are its own "
+                                 "(set es.pop_size)")
+            if self.high_level != "ppo":
+                raise ValueError("budget: a budget rule sets PPO's rho steps; with high_level: pgpe the steps "
+                                 "are rho_es's")
+            if self.budget_pop_size is None:
+                raise ValueError(f"budget_pop_size: required with budget: {self.budget}")
+        elif self.budget_pop_size is not None:
+            raise ValueError("budget_pop_size: only used with budget: low_level_steps or sequential_steps")
+        if self.high_level == "pgpe" and self.method == "random":
+            raise ValueError("high_level: random has no rho to train")
+        return self
+
     def seed_config(self, seed: int) -> "Config":
         """The config of one seed of a group: an ordinary single-seed run's."""
         return self.model_copy(update={"seed": seed, "seeds": None})
@@ -263,14 +315,34 @@ class Config(_Strict):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)
 
 
-# Keys that cannot change what a run computes: where its work runs and how often it is checkpointed. A run may
-# continue (`evoctl train` on its run directory, `evoctl resume --set`) with other values of these, and only these.
-RESULT_FREE = ("service", "checkpoint")
+# Keys that cannot change what a run computes: where its work runs, how often it is checkpointed, and the learning
+# curve's evaluations (they read the state and draw from eval.seed, never the training's keys). A run may continue
+# (`evoctl train` on its run directory, `evoctl resume --set`) with other values of these, and only these. An entry is
+# a section (all its keys) or one dotted key.
+RESULT_FREE = ("service", "checkpoint", "eval.every", "eval.curve_episodes")
 
 
 def result_free(key: str) -> bool:
-    """Whether the dotted config key `key` cannot change a run's results (it lies under RESULT_FREE)."""
-    return key.split(".", 1)[0] in RESULT_FREE
+    """Whether the dotted config key `key` cannot change a run's results (it is, or lies under, a RESULT_FREE entry)."""
+    return any(key == k or key.startswith(k + ".") for k in RESULT_FREE)
+
+
+def result_free_text() -> str:
+    """RESULT_FREE as a user reads it: `service.*, checkpoint.*, eval.every, eval.curve_episodes`."""
+    return ", ".join(k if "." in k else f"{k}.*" for k in RESULT_FREE)
+
+
+def without_result_free(cfg: "Config") -> "Config":
+    """`cfg` with every RESULT_FREE key at its default: what two configs that compute the same run share."""
+    data = cfg.model_dump(mode="json")
+    defaults = Config().model_dump(mode="json")
+    for key in RESULT_FREE:
+        *parents, last = key.split(".")
+        node, default = data, defaults
+        for p in parents:
+            node, default = node[p], default[p]
+        node[last] = default[last]
+    return Config.model_validate(data)
 
 
 def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
@@ -410,6 +482,9 @@ def _problems(err: ValidationError) -> list[str]:
             msg = f"unknown value {e.get('input')!r}; expected {msg.removeprefix('Input should be ')}"
         elif rest:
             msg = f"element {rest[0]}: {msg}"
+        named, _, text = msg.partition(": ")
+        if field == "config" and text and named in config_keys():
+            field, msg = named, text  # a whole-config rule that names the key at fault (Config's model validator)
         lines.append(f"{field}: {msg}")
     return lines
 
@@ -548,7 +623,7 @@ def with_settings(cfg: Config, overrides: list[str]) -> Config:
     new = with_overrides(cfg, overrides)  # unknown keys and bad values first, all at once
     refused = [k for k in (item.split("=", 1)[0].strip() for item in overrides) if not result_free(k)]
     if refused:
-        allowed = " and ".join(f"{k}.*" for k in RESULT_FREE)
+        allowed = result_free_text()
         raise ConfigError("\n".join(f"{k}: cannot change when a run continues: it changes the results (only "
                                      f"{allowed} can; train a new run for another {k})" for k in refused))
     return new

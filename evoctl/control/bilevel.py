@@ -147,7 +147,9 @@ class BiLevel:
                 u = lowlevel.blend(beta.alpha, u, u_nn, joints)
             nxt, reward = self.physics_step(c, target, u, hold)
             active = c.t < self.episode_steps
-            trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active} if record else None
+            # qpos: every coordinate (the goal's and an obstacle's slide joints too), for a replay of the episode
+            trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active,
+                     "qpos": c.env_state.pipeline_state.qpos} if record else None
             return nxt, (reward, trace)
 
         carry, (rewards, trace) = jax.lax.scan(low_level, carry, jnp.arange(self.G), unroll=self.unroll)

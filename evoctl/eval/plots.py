@@ -1,10 +1,14 @@
 """The report's figures, one set per table: learning curves, state visitation and one trajectory per row.
 
 File names depend only on env / Kp / method / variant:
-  learning_curves_<env>[_kp<Kp>].png     training returns vs rho steps, one line per group (seed mean)
+  learning_curves_<env>[_kp<Kp>].png     Figures 3-12: evaluation return vs rho steps (the learning curve each run
+      recorded while it trained, `eval.every`), one line per group: the mean over its seeds, shaded +-1 std of the
+      evaluation episodes pooled over them; runs without a recorded curve draw their training returns instead
   state_visitation_<env>[_kp<Kp>].png    histogram of q over the recorded evaluation episodes
   trajectory_<env>[_kp<Kp>]_<method>[_<variant>].png  a_k, q, goal, u_t, r_t of one episode (no Kp in the name
       for the Kp-free methods: one figure serves every Kp table)
+  rho_ablation_<env>_kp<Kp>_evocontrol_<variant>.png  appendix J.10 (Figures 24-25): a_k, q with the goal, r_t
+      and R of the same episode under the trained, a random and a zero rho, side by side (EvoControl rows only)
 The Kp part of the first two is there only when the environment has tables for several Kp.
 
 Figures are drawn on an Agg canvas of their own, never through pyplot, so no global backend or state is touched.
@@ -26,7 +30,7 @@ from evoctl.config import ENV_LABELS
 from evoctl.eval.cache import RunEval
 from evoctl.eval.stats import normalized_score
 from evoctl.eval.tables import Group, fmt, kp_slug, kp_text, table_title
-from evoctl.io.metrics import MetricsError, read_metrics
+from evoctl.io.metrics import MetricsError, read_curve, read_metrics
 from evoctl.learn.schedule import Schedule
 
 log = logging.getLogger(__name__)
@@ -72,6 +76,42 @@ def mean_curve(curves: list[tuple[np.ndarray, np.ndarray]]):
             np.asarray([np.max(v) for v in vals]))
 
 
+def pooled_curve(curves: list[dict]):
+    """Learning curves (`io.metrics.read_curve`'s dicts, or the same keys from a results file) of a group's seeds:
+    (rho steps, mean over the seeds, std of every seed's evaluation episodes pooled) at each evaluated point, in
+    training order. Points are matched by `step` (units done): two points may share a rho step (before and after an
+    ES phase, which evolves beta_NN without rho steps)."""
+    by_step: dict[int, list[tuple[float, float, float, float]]] = {}
+    for c in curves:
+        for row in zip(c["step"], c["rho_steps"], c["return_mean"], c["return_std"], c["episodes"]):
+            by_step.setdefault(int(row[0]), []).append(tuple(float(v) for v in row[1:]))
+    xs, means, stds = [], [], []
+    for step in sorted(by_step):
+        rho, m, s, n = (np.asarray(v) for v in zip(*by_step[step]))
+        total = float(n.sum())
+        # Law of total variance over the seeds' episodes: within-seed variance plus the spread of the seed means.
+        within = float(np.sum(np.where(n > 1, s**2 * (n - 1), 0.0)))
+        between = float(np.sum(n * (m - np.sum(n * m) / total) ** 2))
+        xs.append(int(rho[0]))
+        means.append(float(np.mean(m)))
+        stds.append(math.sqrt((within + between) / (total - 1)) if total > 1 else 0.0)
+    return np.asarray(xs, np.int64), np.asarray(means), np.asarray(stds)
+
+
+def evaluation_curves(g: Group) -> list[dict]:
+    """The learning curves the group's runs recorded (those with none, or an unreadable metrics file, left out)."""
+    curves = []
+    for r in g.runs:
+        try:
+            c = read_curve(r.run_dir)
+        except MetricsError as e:
+            log.warning("%s", e)
+            continue
+        if c["step"].size:
+            curves.append(c)
+    return curves
+
+
 # --- drawing ------------------------------------------------------------------------------------------------------
 def _figure(w: float, h: float) -> Figure:
     fig = Figure(figsize=(w, h), dpi=100, layout="constrained")
@@ -93,13 +133,27 @@ def _colors(n: int):
     return [cmap(i % cmap.N) for i in range(n)]
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n > 1 else ''}"
+
+
 def plot_learning_curves(t: dict, path: Path) -> Path:
+    """Figures 3-12 for table `t`: the recorded evaluation curves where its runs have them (else, for the whole
+    figure, the training returns of its PPO updates)."""
     fig = _figure(8, 4.5)
     ax = fig.add_subplot(1, 1, 1)
     groups = t["groups"]
-    for g, color in zip(groups, _colors(len(groups))):
+    recorded = [evaluation_curves(g) for g in groups]
+    evaluated = any(recorded)
+    for g, color, own in zip(groups, _colors(len(groups)), recorded):
         if g.method == "random":  # never trained: its evaluation return is the line
             ax.axhline(g.mean_return, color=color, ls="--", label=f"{g.label} (evaluation)")
+            continue
+        if evaluated:
+            if own:
+                xs, mean, std = pooled_curve(own)
+                ax.plot(xs, mean, color=color, marker=".", ms=3, label=f"{g.label} ({_seeds(len(own))})")
+                ax.fill_between(xs, mean - std, mean + std, color=color, alpha=0.2, lw=0)
             continue
         curves = []
         for r in g.runs:
@@ -111,12 +165,16 @@ def plot_learning_curves(t: dict, path: Path) -> Path:
         if not curves:
             continue
         xs, mean, lo, hi = mean_curve(curves)
-        ax.plot(xs, mean, color=color, label=f"{g.label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+        ax.plot(xs, mean, color=color, label=f"{g.label} ({_seeds(len(curves))})")
         if len(curves) > 1:
             ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
     ax.set_xlabel("ρ policy steps")
-    ax.set_ylabel("training episode return")
-    ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
+    if evaluated:
+        ax.set_ylabel("evaluation return R (mean over seeds, ±1 std shaded)")
+        ax.set_title(f"Evaluation return R vs ρ policy steps — {table_title(t).replace('`', '')}")
+    else:
+        ax.set_ylabel("training episode return")
+        ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     return _save(fig, path)
@@ -211,6 +269,57 @@ def plot_trajectory(g: Group, run: RunEval, ref: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_rho_ablation(g: Group, run: RunEval, path: Path) -> Path:
+    """Figures 24-25: `run`'s recorded episode under each high level (`run.trace` and `run.rho_traces`), one column
+    each, the rows sharing their y-axis so the columns compare."""
+    from evoctl.eval.evaluate import RHO_LABELS, RHOS
+
+    traces = [(rho, run.trace if rho == "trained" else run.rho_traces[rho]) for rho in RHOS]
+    fig = _figure(12, 6.5)
+    axes = fig.subplots(3, len(traces), sharex=True, sharey="row", squeeze=False)
+    G = int(run.cfg.control.G)
+    for col, (rho, tr) in enumerate(traces):
+        r = np.asarray(tr["reward"], np.float64)
+        t = np.arange(r.size)
+        q = np.asarray(tr["q"], np.float64).reshape(r.size, -1)
+        a = np.asarray(tr["high_level_action"], np.float64)
+        a = a.reshape(a.shape[0], -1)[: math.ceil(r.size / G)]
+        ax_a, ax_q, ax_r = axes[:, col]
+        for j in range(a.shape[1]):  # a_k holds for the G low-level steps of its high-level step
+            ax_a.step(np.arange(a.shape[0] + 1) * G, np.append(a[:, j], a[-1, j]), where="post", lw=1,
+                      color=f"C{j % 10}")
+        for j in range(q.shape[1]):
+            ax_q.plot(t, q[:, j], lw=1, color=f"C{j % 10}", label="q_0" if q.shape[1] == 1 else None)
+        if tr["goal"] is not None:
+            ax_q.axhline(tr["goal"], color="red", lw=1.5, label="q_goal")
+        ax_r.plot(t, r, color="C3", lw=1)
+        ax_a.set_title(f"{RHO_LABELS[rho]}\nR = {fmt(float(r.sum()), 4)}", fontsize=9)
+        ax_r.set_xlabel(f"low-level step t ({1.0 / tr['dt']:g} Hz)", fontsize=8)
+        for ax in (ax_a, ax_q, ax_r):
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=7)
+    axes[0, 0].set_ylabel("a_k (high-level action)", fontsize=8)
+    axes[1, 0].set_ylabel("q (rad)", fontsize=8)
+    axes[2, 0].set_ylabel("r_t", fontsize=8)
+    if axes[1, 0].get_legend_handles_labels()[0]:
+        axes[1, 0].legend(fontsize=7, loc="best")
+    kp_label = f", K_p = {kp_text(g.kp)}" if g.kp is not None else ""
+    fig.suptitle(f"{g.label} without the high level's information (appendix J.10) — {ENV_LABELS.get(g.env, g.env)}"
+                 f"{kp_label}, training seed {run.cfg.seed}", fontsize=10)
+    return _save(fig, path)
+
+
+def rho_ablation_plots(t: dict, plots_dir: Path) -> dict:
+    """Table `t`'s J.10 figures, {row label: path}: one per EvoControl row whose run has the ablated episodes."""
+    files = {}
+    for g in t["groups"]:
+        run = next((r for r in g.runs if r.trace and {"random", "zero"} <= set(r.rho_traces)), None)
+        if run is not None:
+            path = plots_dir / f"rho_ablation_{t['env']}_{kp_slug(g.kp)}_{g.slug}.png"
+            files[g.label] = plot_rho_ablation(g, run, path)
+    return files
+
+
 # --- one table's figures ------------------------------------------------------------------------------------------
 def table_plots(t: dict, plots_dir: Path, drawn: set[str]) -> dict:
     """Draw table `t`'s figures into `plots_dir`: {"learning_curves": path, "state_visitation": path,
@@ -232,4 +341,5 @@ def table_plots(t: dict, plots_dir: Path, drawn: set[str]) -> dict:
             plot_trajectory(g, run, t["ref"], path)
             drawn.add(path.name)
         files["trajectories"][g.label] = path
+    files["rho_ablations"] = rho_ablation_plots(t, plots_dir)
     return files

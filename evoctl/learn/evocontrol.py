@@ -10,6 +10,11 @@ One run is K sections (evoctl.learn.schedule). Section k:
   3. `end_section`: beta_NN takes the parameters `es.pick` names (`best`: the best member of this section's
      generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to the next section's.
 
+With `high_level: pgpe` (appendix J.8) the PPO phase is a high-level ES phase instead: `rho_es_inputs`,
+`rho_chunk_fitness` and `rho_tell` are the same three steps for a population of rho's actor (evoctl.learn.rho_pgpe),
+with beta frozen; rho acts with the PGPE centre (PPO's state keeps it as its parameters, so everything that reads
+rho reads it there). The ES phase of beta_NN is unchanged.
+
 Under `low_level: ppo` (the J.1 ablation, evoctl.learn.low_ppo) step 2 is instead `low_level_update`s: PPO
 updates of beta_NN at 500 Hz with rho frozen (acting with its mode), on `low_ppo`, a PPO state of its own; step 3
 gives beta_NN the actor's parameters. PGPE's state is then carried unused.
@@ -32,7 +37,7 @@ from flax import struct
 
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
-from evoctl.learn import pgpe, ppo
+from evoctl.learn import pgpe, ppo, rho_pgpe
 from evoctl.learn.low_ppo import LowLevelPPO
 from evoctl.learn.schedule import DONE, ES_PHASE, PPO_PHASE, Schedule
 
@@ -51,6 +56,7 @@ class EvoState:
     ppo: ppo.PPOState
     pgpe: pgpe.PGPEState
     run_key: jax.Array  # uint32[2]
+    rho_pgpe: pgpe.PGPEState | None = None  # rho's PGPE (high_level: pgpe); None (no leaves) with PPO
     low_ppo: ppo.PPOState | None = None  # beta_NN's PPO (low_level: ppo); None (no leaves) under PGPE
 
 
@@ -61,6 +67,7 @@ class EvoControl:
     schedule: Schedule
     ppo: ppo.PPO
     pgpe_cfg: pgpe.PGPEConfig
+    rho_pgpe_cfg: pgpe.PGPEConfig | None = None  # high_level: pgpe
     low: LowLevelPPO | None = None  # beta_NN's PPO, under low_level: ppo
 
     @classmethod
@@ -70,8 +77,13 @@ class EvoControl:
         bl = build_bilevel(cfg) if bilevel is None else bilevel
         rho = ppo.PPO(cfg.ppo, HighLevelEnv(bl))
         schedule = Schedule.from_config(cfg, bl.G, bl.episode_steps)
+        rho_cfg = pgpe.PGPEConfig.from_es(cfg.rho_es) if cfg.high_level == "pgpe" else None
         low = LowLevelPPO.build(cfg, bl, rho.policy(deterministic=True)) if schedule.low_ppo else None
-        return cls(cfg, bl, schedule, rho, pgpe.PGPEConfig.from_es(cfg.es), low)
+        return cls(cfg, bl, schedule, rho, pgpe.PGPEConfig.from_es(cfg.es), rho_cfg, low)
+
+    @property
+    def rho_by_pgpe(self) -> bool:
+        return self.rho_pgpe_cfg is not None
 
     @property
     def num_params(self) -> int:
@@ -96,6 +108,10 @@ class EvoControl:
         else:
             flat = jnp.zeros((0,), jnp.float32)
         phase = PPO_PHASE if self.schedule.updates_per_section > 0 else DONE
+        ppo_state, rho_state = self.ppo.init(jax.random.fold_in(run_key, 1)), None
+        if self.rho_by_pgpe:
+            ppo_state = ppo_state.replace(obs_norm=rho_pgpe.identity_normalizer(self.ppo.env.observation_size))
+            rho_state = pgpe.init(rho_pgpe.actor_flat(ppo_state.params), self.rho_pgpe_cfg)
         return EvoState(
             section=jnp.zeros((), jnp.int32),
             phase=jnp.asarray(phase, jnp.int32),
@@ -104,15 +120,16 @@ class EvoControl:
             beta_flat=flat,
             section_best=flat,
             section_best_fitness=jnp.asarray(-jnp.inf, jnp.float32),
-            ppo=self.ppo.init(jax.random.fold_in(run_key, 1)),
+            ppo=ppo_state,
             pgpe=pgpe.init(flat, self.pgpe_cfg),
             run_key=run_key,
+            rho_pgpe=rho_state,
         )
 
     def add_low_level(self, state: EvoState) -> EvoState:
         """`state` (from `init_rho`) with beta_NN's PPO state: its actor is the state's beta_NN, its envs reset with
         rho's initial policy."""
-        key = jax.random.fold_in(state.run_key, 4)
+        key = jax.random.fold_in(state.run_key, 5)  # 4 is rho's PGPE generations' (high_level: pgpe)
         return state.replace(low_ppo=self.low.init(key, state.beta_flat, self._frozen_rho(state.ppo, state.alpha)))
 
     def ppo_episode_starts(self, state: EvoState) -> tuple:
@@ -185,6 +202,33 @@ class EvoControl:
         )
         return state, metrics
 
+    # --- rho by PGPE (high_level: pgpe) ------------------------------------------------------------------------
+    def rho_generation_key(self, state: EvoState) -> jax.Array:
+        return pgpe.generation_key(jax.random.fold_in(state.run_key, 4), state.section, state.step)
+
+    def rho_es_inputs(self, state: EvoState) -> dict:
+        """Everything needed to score any rho member of this generation (`rho_chunk_fitness`'s arguments but the
+        indices)."""
+        return {
+            "center": state.rho_pgpe.center,
+            "std": state.rho_pgpe.std,
+            "gen_key": self.rho_generation_key(state),
+            "rho_params": self.ppo.policy_params(state.ppo),
+            "beta_flat": state.beta_flat,
+            "alpha": state.alpha,
+        }
+
+    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha) -> jax.Array:
+        keys = jax.random.split(jax.random.fold_in(gen_key, _EPISODE_SALT), self.cfg.rho_es.rollouts)
+        return rho_pgpe.chunk_fitness(self.bilevel, self.ppo.policy(deterministic=True), self.rho_pgpe_cfg, center,
+                                      std, gen_key, indices, rho_params, BetaParams(beta_flat, alpha), keys)
+
+    def rho_tell(self, state: EvoState, fitness: jax.Array):
+        """PGPE's update of rho from the generation's fitness (pop_size,); rho then acts with the new centre."""
+        new_pgpe, metrics = pgpe.tell(state.rho_pgpe, self.rho_generation_key(state), fitness, self.rho_pgpe_cfg)
+        params = rho_pgpe.with_actor(state.ppo.params, new_pgpe.center)
+        return state.replace(rho_pgpe=new_pgpe, ppo=state.ppo.replace(params=params), step=state.step + 1), metrics
+
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         """beta_NN takes the section's pick (when it evolved), then the next section starts (or the run is done).
         `evolved` and `done` are host booleans (static under jit)."""
@@ -206,6 +250,20 @@ class EvoControl:
         )
 
     # --- the trained controller -------------------------------------------------------------------------------
+    def policy_and_params(self, state: EvoState):
+        """rho as it is evaluated: its mode (the `random` baseline samples uniformly), and its parameters."""
+        if self.cfg.method == "random":
+            return ppo.random_policy, ppo.random_params(self.ppo.env.action_size)
+        return self.ppo.policy(deterministic=True), self.ppo.policy_params(state.ppo)
+
+    def evaluation_returns(self, state: EvoState, keys: jax.Array, final_alpha: str = "section") -> jax.Array:
+        """Undiscounted returns of one episode per key (`evaluation_keys`) of the controller `state` acts with
+        (`final_beta`): the appendix H protocol's episodes, and the learning curve's during training. Reads the
+        state only: its randomness is the keys'."""
+        policy, params = self.policy_and_params(state)
+        beta = self.final_beta(state, final_alpha)
+        return jax.vmap(lambda k: self.bilevel.episode_return(k, policy, params, beta))(keys)
+
     def final_beta(self, state: EvoState, final_alpha: str = "section") -> BetaParams:
         """The low-level controller `state` acts with: beta_NN blended with the PD law by the state's alpha
         (`section`: the last section's, which beta_NN was evolved at) or, for EvoControl, by 0 (`zero`: Algorithm 2's
@@ -213,3 +271,9 @@ class EvoControl:
         if final_alpha == "zero" and self.schedule.evocontrol:
             return BetaParams(state.beta_flat, jnp.zeros_like(state.alpha))
         return BetaParams(state.beta_flat, state.alpha)
+
+
+def evaluation_keys(seed: int, episodes: int) -> jax.Array:
+    """The evaluation episodes' keys: from `eval.seed` alone, never a training seed, so every run is scored on the
+    same episodes."""
+    return jax.random.split(jax.random.PRNGKey(seed), episodes)

@@ -7,9 +7,16 @@ beta_NN at 500 Hz; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J
 rollout cannot depend on beta_NN, so that phase's units are skipped (`evolves`). The non-EvoControl methods have
 one PPO-only section (`random`: no update at all) and alpha = 1 (no network).
 
+With `high_level: pgpe` (appendix J.8) a section's first phase is `rho_es.generations` PGPE generations of rho
+instead of PPO updates (`updates_per_section` counts either: the high-level phase's units), and every method,
+the baselines too, has `es.sections` sections, so rho gets K x rho_es.generations generations.
+
 The low level's PPO gets J.1's budget, `low_ppo.total_steps` (default ppo.total_steps x G) low-level steps, spread
 over the sections that train beta_NN: K - 1 under linear annealing (1M x 16 / (1024 x 10 x 7) = 223 updates a
 section at the paper's sizes), K under none.
+
+A baseline's PPO rho steps follow `budget` (appendix J.3, `rho_steps`): ppo.total_steps, or as many low-level
+environment steps, in all or sequential, as an EvoControl run of `budget_pop_size` members (`budget_env_steps`).
 """
 
 from __future__ import annotations
@@ -40,11 +47,18 @@ class Schedule:
 
     @classmethod
     def from_config(cls, cfg, G: int, episode_steps: int) -> "Schedule":
+        """`G`: low-level steps per rho step of this method (1 for torque_hf)."""
         p, e = cfg.ppo, cfg.es
         evocontrol = cfg.method == "evocontrol"
         low_ppo = evocontrol and cfg.low_level == "ppo"
-        sections = e.sections if evocontrol else 1
-        updates = 0 if cfg.method == "random" else max(p.total_steps // (p.num_envs * p.num_steps * sections), 1)
+        if cfg.high_level == "pgpe":
+            r = cfg.rho_es
+            sections, updates, steps_per_update = e.sections, r.generations, r.pop_size * r.rollouts * episode_steps
+        else:
+            sections = e.sections if evocontrol else 1
+            total = rho_steps(cfg, G, episode_steps)
+            updates = 0 if cfg.method == "random" else max(total // (p.num_envs * p.num_steps * sections), 1)
+            steps_per_update = p.num_envs * p.num_steps * G
         lp = cfg.low_ppo
         low_batch = lp.num_envs * lp.num_steps
         trained = sections - 1 if e.anneal == "linear" else sections  # sections at alpha < 1
@@ -55,7 +69,7 @@ class Schedule:
             updates_per_section=updates,
             generations=e.generations if evocontrol and not low_ppo else 0,
             linear_anneal=e.anneal == "linear",
-            steps_per_update=p.num_envs * p.num_steps * G,
+            steps_per_update=steps_per_update,
             steps_per_generation=e.pop_size * e.rollouts * episode_steps,
             low_updates=max(low_total // (low_batch * max(trained, 1)), 1) if low_ppo else 0,
             steps_per_low_update=low_batch,
@@ -134,6 +148,32 @@ class Schedule:
         """Low-level environment steps of the whole run."""
         return self.env_steps(self.sections, DONE, 0)
 
+    @property
+    def updates_total(self) -> int:
+        return self.sections * self.updates_per_section
+
+    def ppo_updates_done(self, section: int, phase: int, step: int) -> int:
+        """PPO updates done up to (section, phase, step), over the whole run."""
+        if phase == DONE:
+            return self.updates_total
+        return section * self.updates_per_section + (step if phase == PPO_PHASE else self.updates_per_section)
+
+    def curve_point(self, every: int, section: int, phase: int, step: int) -> bool:
+        """Whether the learning curve evaluates the state at (section, phase, step), `every` PPO updates apart
+        (0: never): the start, every `every`-th update and the last, each section end that evolved beta_NN (beta
+        changed while rho did not), and the end. Where two positions hold the same parameters (an update and the
+        phase change after it) both are points and share one `units_done`: the loop evaluates that once."""
+        if every <= 0:
+            return False
+        if phase == DONE:
+            return True
+        if phase == PPO_PHASE and step == 0:
+            return section == 0 or self.evolves(section - 1)
+        if phase == ES_PHASE and step > 0:
+            return False
+        updates = self.ppo_updates_done(section, phase, step)
+        return updates % every == 0 or updates == self.updates_total
+
     def progress(self, section: int, phase: int, step: int, alpha: float) -> dict:
         """Plain-Python progress, for checkpoints' metadata, logs and the progress bar."""
         return {
@@ -145,6 +185,29 @@ class Schedule:
             "units_total": self.units_total,
             "env_steps": self.env_steps(section, phase, step),
         }
+
+
+# --- equal-compute budgets (appendix J.3) ----------------------------------------------------------------------
+def budget_env_steps(cfg, episode_steps: int) -> int:
+    """Low-level environment steps of the EvoControl run a baseline is matched to under `cfg.budget`: that run's
+    rho steps (ppo.total_steps) at control.G low-level steps each, plus its ES steps. `low_level_steps` (J.3.1)
+    counts every ES step, K x es.generations x budget_pop_size x es.rollouts x episode_steps; `sequential_steps`
+    (J.3.2) only those one after another, K x es.generations x episode_steps (members and rollouts run in
+    parallel). As the paper counts them, all K sections' generations count, although evoctl's EvoControl skips the
+    alpha = 1 ones (`Schedule.evolves`), and PPO's steps count whole in both rules."""
+    e = cfg.es
+    es_steps = e.sections * e.generations * episode_steps
+    if cfg.budget == "low_level_steps":
+        es_steps *= cfg.budget_pop_size * e.rollouts
+    return cfg.ppo.total_steps * cfg.control.G + es_steps
+
+
+def rho_steps(cfg, G: int, episode_steps: int) -> int:
+    """rho steps a PPO-trained run gets: ppo.total_steps, or under a J.3 budget the matched EvoControl run's
+    low-level steps over this method's `G` low-level steps per rho step (rounded down)."""
+    if cfg.budget == "rho_steps":
+        return cfg.ppo.total_steps
+    return budget_env_steps(cfg, episode_steps) // G
 
 
 def first(x):

@@ -24,7 +24,7 @@ import ray
 import ray._private.ray_constants as ray_constants
 from ray._raylet import AuthenticationTokenLoader
 
-from evoctl.runtime.units import units_for
+from evoctl.runtime.units import BETA, populations, units_for
 from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
@@ -111,7 +111,9 @@ def connect(cfg, address: str | None = None) -> bool:
             else:
                 _use_run_token()
                 with _loopback_node():
-                    ray.init(dashboard_host=cfg.service.dashboard_host)
+                    # "local": always a new Ray of this run's own, never a cluster `ray start` left on this host
+                    # (ray.init would join that one, under another token and off loopback).
+                    ray.init(address="local", dashboard_host=cfg.service.dashboard_host)
     except (ConnectionError, RuntimeError, ValueError) as err:
         if not address:
             disconnect()
@@ -121,11 +123,12 @@ def connect(cfg, address: str | None = None) -> bool:
 
 
 class RayExecutor:
-    """ES generations on the worker pool; PPO updates (rho's, and beta_NN's under `low_level: ppo`) on the learner
-    actor (without one, in the driver). A run without ES generations (`low_level: ppo`) starts no pool."""
+    """ES generations (beta_NN's, or rho's under `high_level: pgpe`) on the worker pool; PPO updates (rho's, and
+    beta_NN's under `low_level: ppo`) on the learner actor (without one, in the driver). A run without a population
+    to score (a PPO baseline, or `low_level: ppo` with rho by PPO) starts no pool."""
 
     def __init__(self, pool: ESWorkerPool | None, learner: RemoteLearner | None = None, owns_ray: bool = False,
-                 cfg=None):
+                 cfg=None):  # cfg: the run's (default: the pool's)
         self.pool = pool
         self.learner = learner
         self.units = units_for(pool.cfg if cfg is None else cfg)
@@ -139,11 +142,13 @@ class RayExecutor:
         `service.workers`) and the learner; both start compiling at once, in their own processes."""
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
-        pool = ESWorkerPool(cfg, workers) if units_for(cfg).ec.schedule.generations > 0 else None
+        pool = ESWorkerPool(cfg, workers) if populations(cfg) else None
+        # A PGPE-trained rho has no PPO update to run; beta_NN's PPO (low_level: ppo) runs on the learner too.
+        learner = learner and (cfg.high_level == "ppo" or units_for(cfg).ec.schedule.low_ppo)
         return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray, cfg)
 
-    def evaluate(self, state):
-        return self.pool.evaluate(self.units.es_inputs(state))
+    def evaluate(self, state, population: str = BETA):
+        return self.pool.evaluate(self.units.es_inputs(state, population), population)
 
     def ppo_update(self, state):
         return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)

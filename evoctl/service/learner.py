@@ -32,7 +32,7 @@ class PPOLearner:
         self.units = units_for(cfg)
         # Compile now, from shapes (or load the stored program): a learner that answers is ready to update.
         shapes = lambda: (self.units.state_shapes(),)
-        compiles = self.units.ppo_update.compile_in_background(shapes)
+        compiles = [] if self.units.ec.rho_by_pgpe else self.units.ppo_update.compile_in_background(shapes)
         if self.units.ec.schedule.low_ppo:
             compiles.append(self.units.low_level_update.compile_in_background(shapes))
         for compiled in compiles:

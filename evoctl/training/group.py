@@ -23,7 +23,8 @@ from evoctl.io.checkpoint import CheckpointError, CheckpointManager, load_checkp
 from evoctl.io.metrics import MetricsLogger
 from evoctl.learn.evocontrol import EvoState
 from evoctl.learn.seeds import seed_state, stack
-from evoctl.training.run import LOGGED_KINDS, Run, logged_values, metrics_logger, scalars
+from evoctl.training.run import Run, logged_values, metrics_logger, scalars
+from evoctl.training.machine import LOGGED_KINDS
 
 
 def seed_dir(run_dir: Path, seed: int) -> Path:
@@ -44,6 +45,10 @@ class _SeedLoggers:
 
     def __init__(self, loggers: list[MetricsLogger]):
         self.loggers = loggers
+
+    def steps(self, kind: str) -> set[int]:
+        """The steps every seed has rows of `kind` at."""
+        return set.intersection(*(m.steps(kind) for m in self.loggers))
 
     def flush(self) -> None:
         for m in self.loggers:
@@ -112,6 +117,9 @@ class RunGroup(Run):
 
     def _metrics_logger(self, units_done: int) -> _SeedLoggers:
         return _SeedLoggers([metrics_logger(seed_dir(self.dir, s), units_done) for s in self.seeds])
+
+    def _curve_loggers(self, logger: _SeedLoggers) -> list[MetricsLogger]:
+        return logger.loggers
 
     def _record(self, logger: _SeedLoggers, kind: str, info: dict, host_metrics: dict, extra: dict,
                 wall_time: float) -> dict:
