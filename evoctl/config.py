@@ -79,6 +79,20 @@ VARIANT_LABELS = {
     "delta_position": "Delta Position",
 }
 
+# Training ablations of appendix J that a report keeps apart from the plain method: (key, value) -> what the row's
+# label adds, in the order the label lists them (a run with none of them is the paper's method).
+ABLATION_LABELS = {
+    ("low_level", "ppo"): "beta by PPO (J.1)",
+    ("high_level", "pgpe"): "rho by PGPE (J.8)",
+    ("budget", "low_level_steps"): "low-level-step budget (J.3.1)",
+    ("budget", "sequential_steps"): "sequential-step budget (J.3.2)",
+}
+
+
+def ablations(cfg) -> tuple[str, ...]:
+    """The `ABLATION_LABELS` keys `cfg` sets, as `key=value` (empty for the paper's method)."""
+    return tuple(f"{k}={v}" for k, v in ABLATION_LABELS if getattr(cfg, k) == v)
+
 
 class ConfigError(ValueError):
     """A bad configuration: one line per problem, each naming its field (all of a config's problems at once)."""

@@ -106,6 +106,32 @@ def test_references_pick_the_best_non_evocontrol_baseline_and_pool_seeds():
     assert [g.method for g in t["groups"]] == ["pd_position", "random", "torque_lf", "evocontrol"]
 
 
+def test_training_ablations_are_rows_of_their_own_and_never_a_reference():
+    runs = [
+        fake_run([-4.0, -4.0], "method=random"),
+        fake_run([-2.0, -2.0], "method=pd_position"),
+        fake_run([-1.0, -1.0], "method=pd_position", "high_level=pgpe"),  # best, but J.8's: not the 100 point
+        fake_run([-1.5, -1.5], "method=pd_position", "budget=sequential_steps", "budget_pop_size=8"),
+        fake_run([0.0, 0.0], "method=evocontrol"),
+        fake_run([-3.0, -3.0], "method=evocontrol", "low_level=ppo"),
+        fake_run([-3.5, -3.5], "method=evocontrol", "low_level=ppo", "high_level=pgpe"),
+    ]
+    groups = fake_groups(runs)
+    assert len(groups) == len(runs)  # no ablation pooled with the plain method's runs
+    (t,) = build_tables(groups, per_kp=False)
+    assert t["ref"]["best_baseline"]["label"] == "Fixed Cont. - PD Position"
+    rows = [group_row(g, t["ref"]) for g in t["groups"]]
+    assert [r["label"] for r in rows] == [
+        "Fixed Cont. - PD Position", "Fixed Cont. - PD Position, rho by PGPE (J.8)",
+        "Fixed Cont. - PD Position, sequential-step budget (J.3.2)", "Fixed Cont. - Random",
+        "EvoControl (Full State)", "EvoControl (Full State), beta by PPO (J.1)",
+        "EvoControl (Full State), beta by PPO (J.1), rho by PGPE (J.8)"]
+    by_label = {r["label"]: r for r in rows}
+    assert by_label["EvoControl (Full State), beta by PPO (J.1)"]["R"] == pytest.approx(50.0)
+    assert by_label["EvoControl (Full State), beta by PPO (J.1)"]["ablations"] == ["low_level=ppo"]
+    assert len({g.slug for g in t["groups"]}) == len(runs)  # file names of per-row figures stay apart
+
+
 def test_kp_tables_share_the_kp_free_baselines_and_one_normalisation():
     runs = [
         fake_run([-4.0], "method=random"),

@@ -1,11 +1,14 @@
 """The report's tables: evaluated runs grouped into the rows of Tables 3-5, their normalised scores, and Markdown.
 
-Runs are grouped by (env, Kp, method, variant); a group pools the returns of all its training seeds x episodes.
+Runs are grouped by (env, Kp, method, variant, ablations): a training ablation of appendix J (beta_NN by PPO, rho by
+PGPE, a J.3 budget) is a row of its own after the plain method's. A group pools the returns of all its training
+seeds x episodes.
 The direct-torque methods and `random` do not use Kp, so they form one group per environment that appears in the
 table of every Kp (as in Table 5).
 
 Normalised score R (section 5, appendix H): per environment, 0 = the `random` method's mean return and 100 = the
-mean return of the best non-EvoControl baseline (every method other than `evocontrol` and `random`). Every return
+mean return of the best non-EvoControl baseline (every method other than `evocontrol` and `random`; runs of a
+training ablation are never a reference point). Every return
 is normalised, then the group's mean and 95 % CI (`ci95`) are taken over the pooled normalised returns. The
 reference points are taken over the whole environment, all Kp settings together: in Table 5 only one Kp column
 reaches 100 and the torque baselines score the same in every column (`per_kp=True` normalises each Kp alone).
@@ -20,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from evoctl.config import ENV_LABELS, METHOD_LABELS, METHODS, VARIANT_LABELS, VARIANTS, ControlConfig
+from evoctl.config import (ABLATION_LABELS, ENV_LABELS, METHOD_LABELS, METHODS, VARIANT_LABELS, VARIANTS, ControlConfig,
+                           ablations)
 from evoctl.control.methods import METHOD_LAWS
 from evoctl.eval.cache import RunEval
 from evoctl.eval.stats import ci95, normalized_score
@@ -72,15 +76,19 @@ def _pm(mean: float | None, ci: float | None, digits: int = 3) -> str:
     return f"{fmt(mean, digits)} ± {fmt(ci, digits)}"
 
 
-def method_label(method: str, variant: str | None, cfg=None) -> str:
-    """A row's label in the paper's words; the direct-torque labels name their control rate."""
+def method_label(method: str, variant: str | None, cfg=None, ablated: tuple[str, ...] = ()) -> str:
+    """A row's label in the paper's words; the direct-torque labels name their control rate, and a training ablation
+    (`ablated`: `config.ablations`) follows after a comma: `EvoControl (Full State), beta by PPO (J.1)`."""
     if method == "evocontrol":
-        return f"{METHOD_LABELS[method]} ({VARIANT_LABELS.get(variant, variant)})"
-    if method in ("torque_hf", "torque_lf"):
+        label = f"{METHOD_LABELS[method]} ({VARIANT_LABELS.get(variant, variant)})"
+    elif method in ("torque_hf", "torque_lf"):
         control = cfg.control if cfg is not None else ControlConfig()
         hz = float(control.hz) if method == "torque_hf" else float(control.hz) / int(control.G)
-        return f"{METHOD_LABELS[method]} ({hz:g}Hz)"
-    return METHOD_LABELS.get(method, method)
+        label = f"{METHOD_LABELS[method]} ({hz:g}Hz)"
+    else:
+        label = METHOD_LABELS.get(method, method)
+    names = {f"{k}={v}": text for (k, v), text in ABLATION_LABELS.items()}
+    return ", ".join([label, *(names[a] for a in ablated)])
 
 
 def table_title(t: dict) -> str:
@@ -92,10 +100,11 @@ def table_title(t: dict) -> str:
 
 # --- groups -------------------------------------------------------------------------------------------------------
 def group_key(cfg) -> tuple:
-    """(env, kp, method, variant); kp is None for the methods that ignore it, variant None outside evocontrol."""
+    """(env, kp, method, variant, ablations); kp is None for the methods that ignore it, variant None outside
+    evocontrol, ablations the training ablations the run is (`config.ablations`; empty for the paper's method)."""
     kp = None if cfg.method in KP_FREE else _kp_key(cfg.control.kp)
     variant = cfg.variant if cfg.method == "evocontrol" else None
-    return (cfg.env, kp, cfg.method, variant)
+    return (cfg.env, kp, cfg.method, variant, ablations(cfg))
 
 
 def _config_signature(cfg) -> str:
@@ -119,15 +128,16 @@ class Group:
     kp: Any
     method: str
     variant: str | None
+    ablations: tuple[str, ...] = ()  # config.ablations: the training ablations of its runs
     runs: list[RunEval] = field(default_factory=list)
 
     @property
     def key(self) -> tuple:
-        return (self.env, self.kp, self.method, self.variant)
+        return (self.env, self.kp, self.method, self.variant, self.ablations)
 
     @property
     def label(self) -> str:
-        return method_label(self.method, self.variant, self.runs[0].cfg if self.runs else None)
+        return method_label(self.method, self.variant, self.runs[0].cfg if self.runs else None, self.ablations)
 
     @property
     def returns(self) -> np.ndarray:
@@ -139,7 +149,8 @@ class Group:
 
     @property
     def slug(self) -> str:
-        return self.method + (f"_{self.variant}" if self.variant else "")
+        return "_".join([self.method + (f"_{self.variant}" if self.variant else ""),
+                         *(a.replace("=", "-") for a in self.ablations)])
 
     @property
     def seeds(self) -> list[int]:
@@ -172,8 +183,9 @@ def normalize_returns(returns, random_return: float, best_return: float) -> np.n
 
 def references(groups: list[Group]) -> dict:
     """The 0 and 100 points of the normalised score over `groups` (those of one environment)."""
-    random = [g for g in groups if g.method == "random"]
-    baselines = [g for g in groups if g.method not in NOT_BASELINES]
+    paper = [g for g in groups if not g.ablations]  # the paper's methods set the scale; ablations are scored on it
+    random = [g for g in paper if g.method == "random"]
+    baselines = [g for g in paper if g.method not in NOT_BASELINES]
     ref: dict[str, Any] = {"normalized": bool(random and baselines)}
     if random:
         ref["random_return"] = float(np.mean(np.concatenate([g.returns for g in random])))
@@ -195,6 +207,7 @@ def group_row(g: Group, ref: dict) -> dict:
         "label": g.label,
         "method": g.method,
         "variant": g.variant,
+        "ablations": list(g.ablations),
         "kp": g.kp if not isinstance(g.kp, tuple) else list(g.kp),
         "seeds": len(g.runs),
         "training_seeds": g.seeds,
@@ -226,6 +239,12 @@ def _row_order(method: str, variant: str | None) -> tuple:
     return (m, 0, method)
 
 
+def _ablation_order(ablated: tuple[str, ...]) -> tuple[int, ...]:
+    """A method's plain row first, then its ablations in `config.ABLATION_LABELS`' order."""
+    order = [f"{k}={v}" for k, v in ABLATION_LABELS]
+    return tuple(order.index(a) for a in ablated)
+
+
 def _kp_sort(kp) -> tuple:
     if kp is None:
         return (1, ())
@@ -240,7 +259,7 @@ def build_tables(groups: dict[tuple, Group], per_kp: bool) -> list[dict]:
         kps = sorted({g.kp for g in env_groups if g.kp is not None}, key=_kp_sort) or [None]
         for kp in kps:
             members = [g for g in env_groups if g.kp == kp or g.kp is None]
-            members.sort(key=lambda g: _row_order(g.method, g.variant))
+            members.sort(key=lambda g: (*_row_order(g.method, g.variant), _ablation_order(g.ablations)))
             ref = references(members if per_kp else env_groups)
             tables.append({"env": env, "kp": kp, "several_kp": len(kps) > 1, "groups": members, "ref": ref})
     return tables
