@@ -29,3 +29,4 @@ es:  # tiny.yaml's (only sections and hidden matter here): rho's PPO programs ar
   chunk: 4
 eval:
   episodes: 8
+  every: 0  # as tiny.yaml: no learning curve (its evaluation compiles apart); tests/test_low_ppo.py turns it on
