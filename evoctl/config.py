@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 
 METHODS = (
     "evocontrol",
@@ -78,6 +79,20 @@ VARIANT_LABELS = {
     "delta_position": "Delta Position",
 }
 
+# Training ablations of appendix J that a report keeps apart from the plain method: (key, value) -> what the row's
+# label adds, in the order the label lists them (a run with none of them is the paper's method).
+ABLATION_LABELS = {
+    ("low_level", "ppo"): "beta by PPO (J.1)",
+    ("high_level", "pgpe"): "rho by PGPE (J.8)",
+    ("budget", "low_level_steps"): "low-level-step budget (J.3.1)",
+    ("budget", "sequential_steps"): "sequential-step budget (J.3.2)",
+}
+
+
+def ablations(cfg) -> tuple[str, ...]:
+    """The `ABLATION_LABELS` keys `cfg` sets, as `key=value` (empty for the paper's method)."""
+    return tuple(f"{k}={v}" for k, v in ABLATION_LABELS if getattr(cfg, k) == v)
+
 
 class ConfigError(ValueError):
     """A bad configuration: one line per problem, each naming its field (all of a config's problems at once)."""
@@ -134,6 +149,16 @@ class PPOConfig(_Strict):
         if (self.num_envs * self.num_steps) % self.num_minibatches:
             raise ValueError("num_envs * num_steps must be divisible by num_minibatches")
         return self
+
+
+class LowLevelPPOConfig(PPOConfig):
+    """PPO of the low level (`low_level: ppo`, appendix J.1): the high level's hyperparameters (F.1), with one env
+    step a low-level (500 Hz) step."""
+
+    total_steps: int | None = Field(
+        None, gt=0, description="low-level (500 Hz) steps the low level's PPO takes over the whole run; null: "
+        "ppo.total_steps x control.G (J.1: 1M x G)")
+    hidden: int = Field(256, gt=0, description="width of the critic's 2-layer tanh trunk (the actor is beta_NN)")
 
 
 def _even(v: int) -> int:
@@ -235,6 +260,9 @@ class Config(_Strict):
         "evocontrol", description="evocontrol, or a baseline: a fixed PD law, direct torque or random actions")
     variant: Literal[VARIANTS] = Field(  # type: ignore[valid-type]
         "full_state", description="evocontrol's beta_NN inputs and outputs (Table 2)")
+    low_level: Literal["pgpe", "ppo"] = Field(
+        "pgpe", description="what trains evocontrol's beta_NN: pgpe (neuroevolution, Algorithm 2) or ppo (the J.1 "
+        "ablation: PPO at 500 Hz, settings in low_ppo)")
     high_level: Literal["ppo", "pgpe"] = Field(
         "ppo", description="how rho is trained: PPO (the paper), or PGPE over rho's actor network (the J.8 "
         "ablation; sizes in rho_es; ppo.* then sets only the network's width)")
@@ -250,10 +278,20 @@ class Config(_Strict):
     control: ControlConfig = Field(ControlConfig(), description="the bi-level controller: rates and PD gains")
     ppo: PPOConfig = Field(PPOConfig(), description="PPO, the high-level policy rho")
     es: ESConfig = Field(ESConfig(), description="EvoControl's sections and PGPE, the low-level network beta_NN")
+    low_ppo: LowLevelPPOConfig = Field(LowLevelPPOConfig(), description="PPO of beta_NN at 500 Hz (low_level: ppo)")
     rho_es: RhoESConfig = Field(RhoESConfig(), description="PGPE of rho, with high_level: pgpe (appendix J.8)")
     service: ServiceConfig = Field(ServiceConfig(), description="where the work runs (Ray); never changes results")
     checkpoint: CheckpointConfig = Field(CheckpointConfig(), description="checkpoint cadence; never changes results")
     eval: EvalConfig = Field(EvalConfig(), description="evoctl eval's defaults")
+
+    @field_validator("low_level")
+    @classmethod
+    def _low_level_needs_evocontrol(cls, v, info: ValidationInfo):
+        method = info.data.get("method")  # absent when the method itself is invalid (that error is reported)
+        if v != "pgpe" and method is not None and method != "evocontrol":
+            raise ValueError(f"{v} trains evocontrol's beta_NN; method {method} has no low-level network "
+                             "(use method: evocontrol, or leave low_level: pgpe)")
+        return v
 
     @field_validator("seeds")
     @classmethod

@@ -15,6 +15,10 @@ With `high_level: pgpe` (appendix J.8) the PPO phase is a high-level ES phase in
 with beta frozen; rho acts with the PGPE centre (PPO's state keeps it as its parameters, so everything that reads
 rho reads it there). The ES phase of beta_NN is unchanged.
 
+Under `low_level: ppo` (the J.1 ablation, evoctl.learn.low_ppo) step 2 is instead `low_level_update`s: PPO
+updates of beta_NN at 500 Hz with rho frozen (acting with its mode), on `low_ppo`, a PPO state of its own; step 3
+gives beta_NN the actor's parameters. PGPE's state is then carried unused.
+
 The final controller is the one Algorithm 2 line 21 builds in the last section: beta_NN with that section's alpha
 (1/K under linear annealing, 0 under none), `final_beta`; or, as the algorithm's last line anneals it, alpha = 0.
 
@@ -34,6 +38,7 @@ from flax import struct
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo, rho_pgpe
+from evoctl.learn.low_ppo import LowLevelPPO
 from evoctl.learn.schedule import DONE, ES_PHASE, PPO_PHASE, Schedule
 
 _EPISODE_SALT = 0x7FFFFFFF  # fold-in index for episode keys, far above any member's noise index
@@ -52,6 +57,7 @@ class EvoState:
     pgpe: pgpe.PGPEState
     run_key: jax.Array  # uint32[2]
     rho_pgpe: pgpe.PGPEState | None = None  # rho's PGPE (high_level: pgpe); None (no leaves) with PPO
+    low_ppo: ppo.PPOState | None = None  # beta_NN's PPO (low_level: ppo); None (no leaves) under PGPE
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,15 +68,18 @@ class EvoControl:
     ppo: ppo.PPO
     pgpe_cfg: pgpe.PGPEConfig
     rho_pgpe_cfg: pgpe.PGPEConfig | None = None  # high_level: pgpe
+    low: LowLevelPPO | None = None  # beta_NN's PPO, under low_level: ppo
 
     @classmethod
     def from_config(cls, cfg, bilevel: BiLevel | None = None) -> "EvoControl":
         """Builds the env and its controller (for a Brax env, seconds): evoctl.runtime.units_for keeps one per
         config in a process."""
         bl = build_bilevel(cfg) if bilevel is None else bilevel
+        rho = ppo.PPO(cfg.ppo, HighLevelEnv(bl))
+        schedule = Schedule.from_config(cfg, bl.G, bl.episode_steps)
         rho_cfg = pgpe.PGPEConfig.from_es(cfg.rho_es) if cfg.high_level == "pgpe" else None
-        return cls(cfg, bl, Schedule.from_config(cfg, bl.G, bl.episode_steps), ppo.PPO(cfg.ppo, HighLevelEnv(bl)),
-                   pgpe.PGPEConfig.from_es(cfg.es), rho_cfg)
+        low = LowLevelPPO.build(cfg, bl, rho.policy(deterministic=True)) if schedule.low_ppo else None
+        return cls(cfg, bl, schedule, rho, pgpe.PGPEConfig.from_es(cfg.es), rho_cfg, low)
 
     @property
     def rho_by_pgpe(self) -> bool:
@@ -88,6 +97,11 @@ class EvoControl:
     # --- the state machine's transitions ----------------------------------------------------------------------
     def init(self, seed=None) -> EvoState:
         """The state before any unit, for training seed `seed` (default: the config's; a traced int is fine)."""
+        state = self.init_rho(seed)
+        return state if self.low is None else self.add_low_level(state)
+
+    def init_rho(self, seed=None) -> EvoState:
+        """`init` but beta_NN's PPO state (low_level: ppo; `add_low_level` adds it): the PGPE run's initial state."""
         run_key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
         if self.bilevel.beta is not None:
             flat = self.bilevel.beta.init_flat(jax.random.fold_in(run_key, 2))
@@ -112,6 +126,12 @@ class EvoControl:
             rho_pgpe=rho_state,
         )
 
+    def add_low_level(self, state: EvoState) -> EvoState:
+        """`state` (from `init_rho`) with beta_NN's PPO state: its actor is the state's beta_NN, its envs reset with
+        rho's initial policy."""
+        key = jax.random.fold_in(state.run_key, 5)  # 4 is rho's PGPE generations' (high_level: pgpe)
+        return state.replace(low_ppo=self.low.init(key, state.beta_flat, self._frozen_rho(state.ppo, state.alpha)))
+
     def ppo_episode_starts(self, state: EvoState) -> tuple:
         """Where each of PPO's envs goes on if its episode ends during the next update's rollout, as the flat
         leaves of the env's episode carry (a flat tuple: an output the program cache can describe). Computed apart
@@ -123,6 +143,17 @@ class EvoControl:
         starts = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state.ppo.env_state.carry), starts)
         new_ppo, metrics = self.ppo.update(state.ppo, BetaParams(state.beta_flat, state.alpha), starts)
         return state.replace(ppo=new_ppo, step=state.step + 1), metrics
+
+    def _frozen_rho(self, rho: ppo.PPOState, alpha: jax.Array):
+        """What beta_NN's PPO env takes as frozen data: rho's policy parameters and alpha."""
+        return self.ppo.policy_params(rho), alpha
+
+    def low_level_update(self, state: EvoState):
+        """One PPO update of beta_NN with rho frozen (low_level: ppo): (state, metrics). Its episode starts are
+        computed inside: unlike rho's update (a reset beside a nested scan), that compiles no slower than the update
+        alone, and a separate program would compile as long again."""
+        new_low, metrics = self.low.update(state.low_ppo, self._frozen_rho(state.ppo, state.alpha))
+        return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
     def start_es(self, state: EvoState) -> EvoState:
         return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32))
@@ -201,7 +232,9 @@ class EvoControl:
     def end_section(self, state: EvoState, evolved: bool, done: bool) -> EvoState:
         """beta_NN takes the section's pick (when it evolved), then the next section starts (or the run is done).
         `evolved` and `done` are host booleans (static under jit)."""
-        if evolved:
+        if evolved and self.low is not None:
+            flat = self.low.beta_flat(state.low_ppo)
+        elif evolved:
             flat = state.section_best if self.cfg.es.pick == "best" else state.pgpe.center
         else:
             flat = state.beta_flat

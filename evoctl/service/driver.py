@@ -24,11 +24,11 @@ import ray
 import ray._private.ray_constants as ray_constants
 from ray._raylet import AuthenticationTokenLoader
 
-from evoctl.runtime.units import BETA, units_for
+from evoctl.runtime.units import BETA, populations, units_for
 from evoctl.service.errors import ServiceError
 from evoctl.service.learner import RemoteLearner
 from evoctl.service.workers import ESWorkerPool
-from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT
+from evoctl.training.executor import EVALUATE_UNIT, LOW_PPO_UNIT, PPO_UNIT
 
 
 def resolve_address(cfg, address: str | None = None) -> str | None:
@@ -123,13 +123,16 @@ def connect(cfg, address: str | None = None) -> bool:
 
 
 class RayExecutor:
-    """ES generations on the worker pool; PPO updates on the learner actor (without one, in the driver)."""
+    """ES generations (beta_NN's, or rho's under `high_level: pgpe`) on the worker pool; PPO updates (rho's, and
+    beta_NN's under `low_level: ppo`) on the learner actor (without one, in the driver). A run without a population
+    to score (a PPO baseline, or `low_level: ppo` with rho by PPO) starts no pool."""
 
-    def __init__(self, pool: ESWorkerPool, learner: RemoteLearner | None = None, owns_ray: bool = False):
+    def __init__(self, pool: ESWorkerPool | None, learner: RemoteLearner | None = None, owns_ray: bool = False,
+                 cfg=None):  # cfg: the run's (default: the pool's)
         self.pool = pool
         self.learner = learner
-        self.units = units_for(pool.cfg)
-        self.local_units = frozenset() if learner is not None else frozenset({PPO_UNIT})
+        self.units = units_for(pool.cfg if cfg is None else cfg)
+        self.local_units = frozenset() if learner is not None else frozenset({PPO_UNIT, LOW_PPO_UNIT})
         assert EVALUATE_UNIT not in self.local_units
         self._owns_ray = owns_ray
 
@@ -139,9 +142,10 @@ class RayExecutor:
         `service.workers`) and the learner; both start compiling at once, in their own processes."""
         owns_ray = connect(cfg, address)
         gpu = ray.cluster_resources().get("GPU", 0) > 0
-        pool = ESWorkerPool(cfg, workers)
-        learner = learner and cfg.high_level == "ppo"  # a PGPE-trained rho has no PPO update to run
-        return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray)
+        pool = ESWorkerPool(cfg, workers) if populations(cfg) else None
+        # A PGPE-trained rho has no PPO update to run; beta_NN's PPO (low_level: ppo) runs on the learner too.
+        learner = learner and (cfg.high_level == "ppo" or units_for(cfg).ec.schedule.low_ppo)
+        return cls(pool, RemoteLearner(cfg, gpu) if learner else None, owns_ray, cfg)
 
     def evaluate(self, state, population: str = BETA):
         return self.pool.evaluate(self.units.es_inputs(state, population), population)
@@ -149,11 +153,15 @@ class RayExecutor:
     def ppo_update(self, state):
         return self.learner.update(state) if self.learner is not None else self.units.ppo_update(state)
 
+    def low_level_update(self, state):
+        return self.learner.update(state, low=True) if self.learner is not None else self.units.low_level_update(state)
+
     def metrics(self) -> dict:
-        return self.pool.metrics()
+        return self.pool.metrics() if self.pool is not None else {}
 
     def close(self) -> None:
-        self.pool.close()
+        if self.pool is not None:
+            self.pool.close()
         if self.learner is not None:
             self.learner.close()
         if self._owns_ray:

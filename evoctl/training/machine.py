@@ -1,9 +1,10 @@
 """Stepping Algorithm 2's state machine: which unit runs next, decided on the host from the state's counters.
 
-Each `advance` runs one unit: a PPO update (or, with `high_level: pgpe`, a generation of rho's PGPE), an ES
-generation of beta_NN (fitness from the executor, then PGPE's tell), a phase change or a section end. The units
-are pure (evoctl.learn.evocontrol), so whatever runs them, and however often the run is stopped and resumed between
-two of them, the states are the same bits.
+Each `advance` runs one unit: a PPO update (or, with `high_level: pgpe`, a generation of rho's PGPE), a unit of
+the low level's phase (an ES generation of beta_NN: fitness from the executor, then PGPE's tell; or, under
+`low_level: ppo`, a PPO update of beta_NN), a phase change or a section end. The units are pure
+(evoctl.learn.evocontrol), so whatever runs them, and however often the run is stopped and resumed between two of
+them, the states are the same bits.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from evoctl.runtime.units import RHO, Units
 from evoctl.training.executor import Executor, InProcessExecutor
 
 
-# The kinds of unit whose metrics a run logs (a table each): PPO updates, rho's and beta_NN's generations, sections.
-LOGGED_KINDS = ("ppo", "rho_es", "es", "section")
+# The kinds of unit whose metrics a run logs (a table each): PPO updates, rho's and beta_NN's generations, beta_NN's
+# PPO updates (low_level: ppo), sections.
+LOGGED_KINDS = ("ppo", "rho_es", "es", "low_ppo", "section")
 
 
 def counters(state: EvoState) -> tuple[int, int, int]:
@@ -31,8 +33,8 @@ def counters(state: EvoState) -> tuple[int, int, int]:
 
 
 def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, int, int] | None = None):
-    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "rho_es", "es", "phase", "section",
-    "done".
+    """Run one unit of work. Returns (state, kind, metrics), kind one of "ppo", "rho_es", "es", "low_ppo", "phase",
+    "section", "done".
     `at`: the state's (section, phase, step) where the caller has them already (a device read fewer)."""
     schedule = units.ec.schedule
     section, phase, step = counters(state) if at is None else at
@@ -47,7 +49,10 @@ def advance(units: Units, state: EvoState, executor: Executor, at: tuple[int, in
             state, metrics = executor.ppo_update(state)
             return state, "ppo", metrics
         return units.start_es(state), "phase", {}
-    if step < schedule.generations and schedule.evolves(section):
+    if step < schedule.low_units and schedule.evolves(section):
+        if schedule.low_ppo:
+            state, metrics = executor.low_level_update(state)
+            return state, "low_ppo", metrics
         fitness = executor.evaluate(state)
         state, metrics = units.tell(state, jnp.asarray(fitness, jnp.float32))
         return state, "es", metrics

@@ -33,11 +33,13 @@ from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, re
 from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
 from evoctl.training.curve import LearningCurve
-from evoctl.training.executor import EVALUATE_UNIT, PPO_UNIT, Executor, InProcessExecutor
+from evoctl.training.executor import EVALUATE_UNIT, LOW_PPO_UNIT, PPO_UNIT, Executor, InProcessExecutor
 from evoctl.training.machine import LOGGED_KINDS, advance
 from evoctl.training.stop import Interrupted
 
 log = logging.getLogger(__name__)
+
+PPO_KINDS = ("ppo", "low_ppo")  # the units that are PPO updates (checked for divergence, checkpointed by ppo_every)
 
 
 class Diverged(Exception):
@@ -130,7 +132,7 @@ class Run:
         host = jax.device_get(state)  # one batch of transfers; everything below reads the host copy
         progress = self.progress(host)
         progress["wall_time"] = wall_time
-        in_es = progress["phase"] == PHASE_NAMES[ES_PHASE]
+        in_es = progress["phase"] == PHASE_NAMES[ES_PHASE] and not self.ec.schedule.low_ppo  # fitness to score
         for cfg, manager, one in self._checkpoint_targets(host):
             meta = rundir.checkpoint_metadata(cfg, progress, runtime_info())
             score = float(one.section_best_fitness) if in_es else None
@@ -147,7 +149,7 @@ class Run:
             return True
         if kind in ("es", "rho_es"):
             return self.cfg.checkpoint.every == "generation"
-        if kind == "ppo":
+        if kind in PPO_KINDS:
             return info["step"] % self.cfg.checkpoint.ppo_every == 0
         return False
 
@@ -180,7 +182,7 @@ class Run:
         """Whose PPO state is not finite ("" for the run's own; `finite`: the update's flag), or None."""
         return None if bool(np.all(finite)) else ""
 
-    def _check_finite(self, host_metrics: dict, at: tuple[int, int, int]) -> None:
+    def _check_finite(self, host_metrics: dict, at: tuple[int, int, int], kind: str = "ppo") -> None:
         """Raise `Diverged` when the PPO update that started at `at` = (section, phase, step) flagged a non-finite
         loss, gradient or parameter (its metric `finite`, read with the others: no extra device read)."""
         finite = host_metrics.pop("finite", None)
@@ -192,8 +194,9 @@ class Run:
         section, _, step = at
         unit = schedule.units_done(*at) + 1
         kept = f" ({self.last_checkpoint.name})" if self.last_checkpoint else ""
-        raise Diverged(f"{self.dir}: training diverged: non-finite PPO loss, gradient or parameters{whose} in the "
-                       f"update at section {section + 1}/{schedule.sections} ppo step {step} (unit {unit}/"
+        which = "beta_NN's PPO" if kind == "low_ppo" else "PPO"
+        raise Diverged(f"{self.dir}: training diverged: non-finite {which} loss, gradient or parameters{whose} in the "
+                       f"update at section {section + 1}/{schedule.sections} {kind} step {step} (unit {unit}/"
                        f"{schedule.units_total}); it is not checkpointed: the newest checkpoint{kept} is the last "
                        f"finite state")
 
@@ -212,6 +215,7 @@ class Run:
         # This process's units compile in the background: the ES ones while the PPO phase runs.
         local = executor.local_units
         self.units.compile_in_background(init=state is None, ppo=PPO_UNIT in local, evaluate=EVALUATE_UNIT in local,
+                                         low=LOW_PPO_UNIT in local,
                                          curve_episodes=self.cfg.eval.curve_episodes if self.cfg.eval.every else 0)
         try:
             state = self._train(state, executor, progress, should_stop)
@@ -253,8 +257,8 @@ class Run:
                 info, (host_metrics, curve_returns) = read_progress(self.ec.schedule, state,
                                                                     (unit_metrics, curve.in_flight()))
                 host_metrics = dict(host_metrics)
-                if kind == "ppo":
-                    self._check_finite(host_metrics, at)
+                if kind in PPO_KINDS:
+                    self._check_finite(host_metrics, at, kind)
                 extra = executor.metrics() if kind in ("es", "rho_es") else {}
                 values = self._record(metrics, kind, info, host_metrics, extra, wall())
                 self._record_curve(metrics, curve, curve.take(curve_returns), wall())
