@@ -129,8 +129,9 @@ def test_train_again_continues_a_group_bitwise(cfg, uninterrupted, tmp_path, cap
     assert not warnings and resumed.cfg.checkpoint.keep == 4
     assert_same_bits(reference, state)
     for seed in SEEDS:
+        # The result-free settings (checkpoint.*, the learning curve's eval keys) are the new command's.
         assert load_config(tmp_path / "run" / f"s{seed}" / "config.yaml") == cfg.seed_config(seed).model_copy(
-            update={"checkpoint": resumed.cfg.checkpoint})
+            update={"checkpoint": resumed.cfg.checkpoint, "eval": resumed.cfg.eval})
 def test_a_group_stopped_by_sigterm_resumes_to_the_uninterrupted_group(uninterrupted, tmp_path, monkeypatch,
                                                                        capsys):
     """SIGTERM during unit 9 (a PPO update no checkpoint follows): every seed's checkpoint of unit 9 written, exit
