@@ -17,8 +17,21 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # (runtime.environment.actor_env). XLA's CPU fusion emitters recompute every value a deep kinematic chain reads
 # through a slice, at a cost that grows geometrically with the chain's depth: Pusher's 7-body arm is the worst case
 # (benchmarks/pusher_profile.py, docs/performance.md), and compiles take longer. Off, trajectories agree to float32 rounding. Only the
-# CPU backend reads the flag; it must be set before JAX starts its backend, and a user's own setting wins.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+# CPU backend reads the flag; it must be set before JAX starts its backend, and a user's own setting wins. jaxlib
+# 0.11.2 does not know the flag, and XLA aborts the process on an unknown flag: set it only for a jaxlib before 0.11.
+
+
+def _jaxlib_has_fusion_emitter_flag() -> bool:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(part) for part in version("jaxlib").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    return (major, minor) < (0, 11)
+
+
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "") and _jaxlib_has_fusion_emitter_flag():
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 logging.getLogger("absl").setLevel(logging.ERROR)
 

@@ -165,6 +165,17 @@ def test_evoctl_leaves_xla_flags_as_the_user_set_them():
     assert flags("--xla_cpu_use_fusion_emitters=true") == ["--xla_cpu_use_fusion_emitters=true"]
 
 
+def test_the_fusion_emitter_flag_only_for_a_jaxlib_that_knows_it(monkeypatch):
+    """XLA aborts on a flag it does not know (jaxlib 0.11.2 lacks this one): evoctl sets it only before 0.11."""
+    import importlib.metadata
+
+    import evoctl
+
+    for installed, expected in (("0.10.2", True), ("0.11.2", False), ("1.0.0", False)):
+        monkeypatch.setattr(importlib.metadata, "version", lambda name, v=installed: v)
+        assert evoctl._jaxlib_has_fusion_emitter_flag() is expected, installed
+
+
 def test_connect_binds_the_dashboard_to_localhost_unless_asked(cfg, monkeypatch):
     calls = []
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
