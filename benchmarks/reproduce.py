@@ -1,9 +1,20 @@
 """Train and evaluate the methods of the paper's Table 3 (the Brax suite and reacher1d), Table 4 (safety_reacher)
-and Table 5 (reacher1d, Kp sweep).
+and Table 5 (reacher1d, Kp sweep), and the ablations of its appendix J.
 
-    python benchmarks/reproduce.py --budget paper|reduced [--table 3|4|5|all] [--seeds 0 1 2]
-                                   [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...] [--time-limit SECONDS]
-                                   [--out benchmarks/results] [--dry-run]
+    python benchmarks/reproduce.py --budget paper|reduced [--table 3|4|5|all|ablations|j1|j3|j8|j10 ...]
+                                   [--seeds 0 1 2] [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...]
+                                   [--pop-sizes 16 32 ...] [--time-limit SECONDS] [--out benchmarks/results]
+                                   [--dry-run]
+
+The ablations (`--table ablations`, or any of `j1 j3 j8 j10`), on Reacher 1D unless `--envs` names others for J.1
+and J.3.1 (`--envs ant halfcheetah`): first the Table 3 cells they are scored against (`t3-ENV-random`, R's 0; the
+fixed controllers and direct torque, R's 100; EvoControl (Full State) and (Target), the unablated method), then
+J.1 (Table 8, `j1-ENV-ROW`: beta_NN trained by PPO), J.10 (Figures 24-25, `j10-reacher1d-rho_random-ROW`,
+`...-rho_zero-ROW`: the Table 3 EvoControl runs evaluated again with rho replaced; no training), J.3.1 (Tables
+10-14, `j3-1-ENV-popP-ROW`: the baselines trained for as many low-level env steps as EvoControl at es_pop_size P,
+es_rollouts 1, and that EvoControl run), J.3.2 (Tables 15-19, `j3-2-reacher1d-popP-ROW`: as many sequential
+steps), J.8 (Tables 26-27, `j8a-reacher1d-ROW`, `j8b-...`: rho trained by PGPE, version A "1M rho steps" and B
+"the sizes of EvoControl's low-level ES"). `--pop-sizes` is J.3's sweep (default the paper's 16 32 64 128 256).
 
 Table 3's order (the most informative cells first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
@@ -22,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -67,6 +79,79 @@ TABLE3_THEN = ["evocontrol-residual_state", "evocontrol-target_proprio", "evocon
 TABLE5_KP = [1.0, 0.001, 0.1, 10.0]
 KP_FREE = {"torque_lf", "torque_hf", "random"}  # no PD term: one run serves every Kp column
 
+# --- the ablations of appendix J ----------------------------------------------------------------------------------
+ABLATIONS = ["j1", "j10", "j3", "j8"]  # `--table ablations`: in this order (the cheapest informative cells first)
+ABLATION_ENVS = ["reacher1d"]  # J.1 and J.3.1 take --envs (the paper's Ant and HalfCheetah too); the rest reacher1d
+BASELINES = ["pd_position", "torque_lf", "pd_delta", "pd_int_velocity", "torque_hf"]  # the non-EvoControl rows
+EVO_VARIANTS = ["full_state", "target_proprio", "residual_state", "target", "learned_gains", "delta_position"]
+# The Table 3 cells the ablation tables score against: Random (R = 0), the baselines (R = 100 where an ablation keeps
+# Table 3's baselines: J.1, J.8, J.10) and the unablated EvoControl runs J.10 evaluates again.
+ABLATION_REFERENCES = ["random", "pd_position", "torque_lf", "evocontrol-full_state", "evocontrol-target",
+                       "pd_delta", "pd_int_velocity", "torque_hf"]
+J1_VARIANTS = ["full_state", "residual_state", "target_proprio", "target", "delta_position"]  # Table 8's rows
+J3_POP_SIZES = [16, 32, 64, 128, 256]  # J.3's es_pop_size sweep (Tables 10-14 and 15-19)
+J10_VARIANTS = ["full_state", "target"]  # Figures 24 and 25
+J10_RHOS = ["random", "zero"]
+J8_VARIANTS = ["full_state", "residual_state", "target_proprio", "target"]  # Table 27's EvoControl rows
+# J.8's rho_es sizes per budget. A: "1M rho steps", K x generations x pop x 62.5 rho steps = ppo.total_steps (the
+# paper: 8 x 8 x 256 x 62.5 = 1.02M; reduced: 4 x 8 x 96 x 62.5 = 192k against its 204,800). B: the sizes of
+# EvoControl's low-level ES (es.pop_size, es.rollouts of the budget). PPO's env batch is unused with a PGPE-trained
+# rho: kept small (configs/ablations/j8*.yaml).
+J8_SIZES = {
+    "paper": {"a": ["rho_es.generations=8", "rho_es.pop_size=256", "rho_es.rollouts=1"],
+              "b": ["rho_es.generations=8", "rho_es.pop_size=512", "rho_es.rollouts=16"]},
+    "reduced": {"a": ["rho_es.generations=8", "rho_es.pop_size=96", "rho_es.rollouts=1", "rho_es.chunk=32"],
+                "b": ["rho_es.generations=8", "rho_es.pop_size=64", "rho_es.rollouts=4", "rho_es.chunk=32"]},
+}
+J8_COMMON = ["high_level=pgpe", "ppo.num_envs=8", "ppo.num_minibatches=1"]
+
+
+def _row_overrides(row: str) -> list[str]:
+    return dict(METHODS)[row] if row in dict(METHODS) else ["method=evocontrol", f"variant={row.split('-', 1)[1]}"]
+
+
+def plan_ablations(tables: list[str], only: list[str] | None, envs: list[str] | None, pop_sizes: list[int] | None,
+                   budget: str):
+    """(cell, overrides) of the ablations in `tables` (of ABLATIONS), after the Table 3 cells they are scored
+    against; J.10's cells carry no overrides: they evaluate the Table 3 EvoControl runs again (`J10_CELL`)."""
+    def wanted(row):
+        return not only or row in only
+
+    jobs = []
+    envs_j1 = envs or ABLATION_ENVS
+    ref_envs = envs_j1 if set(tables) & {"j1", "j3"} else ABLATION_ENVS
+    refs = [r for r in ABLATION_REFERENCES if wanted(r) or r == "random"]
+    for env in ref_envs:
+        jobs += [(f"t3-{env}-{r}", [f"env={env}", *_row_overrides(r)]) for r in refs]
+    if "j1" in tables:
+        for env in envs_j1:
+            jobs += [(f"j1-{env}-evocontrol-{v}", [f"env={env}", "method=evocontrol", f"variant={v}", "low_level=ppo"])
+                     for v in J1_VARIANTS if wanted(f"evocontrol-{v}")]
+    if "j10" in tables:
+        jobs += [(f"j10-reacher1d-rho_{rho}-evocontrol-{v}", []) for v in J10_VARIANTS for rho in J10_RHOS
+                 if wanted(f"evocontrol-{v}")]
+    if "j3" in tables:
+        evo_rows = [f"evocontrol-{v}" for v in EVO_VARIANTS]
+        rows = [r for r in ["evocontrol-full_state", *BASELINES, *evo_rows[1:]] if wanted(r)]
+        for pop in pop_sizes or J3_POP_SIZES:
+            for kind, envs_here, budget_rule, evo_extra in (
+                    ("1", envs_j1, "low_level_steps", ["es.rollouts=1"]),  # J.3.1: es_rollouts 1, as the paper
+                    ("2", ABLATION_ENVS, "sequential_steps", [])):  # J.3.2: the default rollouts
+                for env in envs_here:
+                    for r in rows:
+                        extra = ([f"es.pop_size={pop}", *evo_extra] if r.startswith("evocontrol")
+                                 else [f"budget={budget_rule}", f"budget_pop_size={pop}"])
+                        jobs.append((f"j3-{kind}-{env}-pop{pop}-{r}", [f"env={env}", *_row_overrides(r), *extra]))
+    if "j8" in tables:
+        rows = [r for r in [*BASELINES, *(f"evocontrol-{v}" for v in J8_VARIANTS)] if wanted(r)]
+        for version in ("a", "b"):
+            jobs += [(f"j8{version}-reacher1d-{r}",
+                      ["env=reacher1d", *_row_overrides(r), *J8_COMMON, *J8_SIZES[budget][version]]) for r in rows]
+    return jobs
+
+
+J10_CELL = re.compile(r"^j10-(?P<env>[a-z0-9_]+)-rho_(?P<rho>[a-z]+)-(?P<row>evocontrol-[a-z_]+)$")
+
 
 def plan_table3(only: list[str] | None, envs: list[str] | None = None):
     overrides = dict(METHODS)
@@ -79,8 +164,11 @@ def plan_table3(only: list[str] | None, envs: list[str] | None = None):
     return jobs
 
 
-def plan(table: str, only: list[str] | None, kps: list[float] | None = None, envs: list[str] | None = None):
+def plan(table: str, only: list[str] | None, kps: list[float] | None = None, envs: list[str] | None = None,
+         pop_sizes: list[int] | None = None, budget: str = "paper"):
     """(cell, overrides) in priority order; each cell trains all its seeds together (one run, `seeds`)."""
+    if table == "ablations" or table in ABLATIONS:
+        return plan_ablations(ABLATIONS if table == "ablations" else [table], only, envs, pop_sizes, budget)
     jobs = plan_table3(only, envs) if table in ("3", "all") else []
     for name, ov in METHODS:
         if only and name not in only:
@@ -101,41 +189,99 @@ def device_name() -> str:
     return d.device_kind.replace(" ", "_") if d.platform != "cpu" else "cpu"
 
 
+def jobs_for(tables: list[str], args) -> list[tuple[str, list[str]]]:
+    """Every cell of `tables` in priority order, each once (the ablations share their Table 3 cells)."""
+    jobs = []
+    for t in tables:
+        if t in ("3", "4", "5", "all"):
+            jobs += plan(t, args.only, args.kp, args.envs)
+    ablations = ABLATIONS if "ablations" in tables else [t for t in ABLATIONS if t in tables]
+    if ablations:
+        jobs += plan_ablations(ablations, args.only, args.envs, args.pop_sizes, args.budget)
+    seen = set()
+    return [(c, ov) for c, ov in jobs if not (c in seen or seen.add(c))]
+
+
+def evaluate_rho(cell: str, seed: int, source_dir: Path, budget: str) -> dict:
+    """J.10: the trained EvoControl run in `source_dir` evaluated with rho replaced (random or zero actions)."""
+    from evoctl.rundir import open_run
+
+    rho = J10_CELL.match(cell)["rho"]
+    opened = open_run(source_dir)
+    if opened.state is None:
+        raise SystemExit(f"{source_dir}: no valid checkpoint to evaluate for {cell}")
+    ec, cfg = opened.ec, opened.cfg
+    t = time.monotonic()
+    returns = evaluate_returns(ec, opened.state, cfg.eval.episodes, cfg.eval.seed, final_alpha="section", rho=rho)
+    row = summary(ec, returns, "section", rho)
+    row.update(name=f"{cell}-s{seed}", budget=budget, device=device_name(), seeds_together=1, train_wall_s=None,
+               total_wall_s=time.monotonic() - t, run_dir=str(source_dir))
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget", choices=sorted(BUDGETS), default="reduced")
-    ap.add_argument("--table", choices=["3", "4", "5", "all"], default="all")
-    ap.add_argument("--envs", nargs="+", default=None, choices=TABLE3_ENVS, help="Table 3's envs (default all)")
+    ap.add_argument("--table", nargs="+", choices=["3", "4", "5", "all", "ablations", *ABLATIONS], default=["all"],
+                    help="tables to run: the paper's 3, 4, 5 (all: the three), or appendix J's ablations")
+    ap.add_argument("--envs", nargs="+", default=None, choices=TABLE3_ENVS,
+                    help="Table 3's envs (default all); J.1's and J.3.1's (default reacher1d)")
     ap.add_argument("--dry-run", action="store_true", help="list the cells that would run, and stop")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
+    ap.add_argument("--pop-sizes", type=int, nargs="+", default=None,
+                    help=f"J.3's es_pop_size sweep (default the paper's {J3_POP_SIZES})")
     ap.add_argument("--time-limit", type=float, default=None, help="stop starting new runs after this many seconds")
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("--runs-dir", default=None, help="where run directories go (default OUT/runs-<budget>)")
     ap.add_argument("--report", action="store_true", help="write the report when done")
     args = ap.parse_args(argv)
+    bad = [p for p in args.pop_sizes or [] if p <= 0 or p % 2]
+    if bad:
+        ap.error(f"--pop-sizes: each a positive even population (antithetic pairs), got {bad[0]}")
 
     out = Path(args.out)
     runs_dir = Path(args.runs_dir or out / f"runs-{args.budget}")
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
-    # Cells measured before, on any device, at this budget.
-    measured = {json.loads(line)["name"] for path in out.glob(f"reproduce-{args.budget}-*.jsonl")
-                for line in path.read_text().splitlines() if line.strip()}
+    # Cells measured before, on any device, at this budget, with the run directory each seed trained in.
+    measured = {}
+    for path in sorted(out.glob(f"reproduce-{args.budget}-*.jsonl")):
+        for line in path.read_text().splitlines():
+            if line.strip():
+                rec = json.loads(line)
+                measured[rec["name"]] = rec.get("run_dir")
     start = time.monotonic()
     done_dirs = []
-    for cell, overrides in plan(args.table, args.only, args.kp, args.envs):
+    for cell, overrides in jobs_for(args.table, args):
         seeds = [seed for seed in args.seeds if f"{cell}-s{seed}" not in measured]
         for seed in sorted(set(args.seeds) - set(seeds)):
             print(f"skip (measured): {cell}-s{seed}", flush=True)
         if not seeds:
             continue
+        j10 = J10_CELL.match(cell)
         if args.dry_run:
-            print(f"would run: {cell} seeds {seeds}  ({' '.join(overrides)})", flush=True)
+            if not j10:  # every cell's config validates before a GPU session spends time on the first
+                load_config(None, BUDGETS[args.budget] + overrides + [f"seeds={seeds}"])
+            what = (f"evaluate t3-{j10['env']}-{j10['row']} with rho {j10['rho']}" if j10 else " ".join(overrides))
+            print(f"would run: {cell} seeds {seeds}  ({what})", flush=True)
             continue
         if args.time_limit is not None and time.monotonic() - start > args.time_limit:
             print(f"time limit reached; not started: {cell}", flush=True)
+            continue
+        if j10:  # no training: the Table 3 run of each seed, evaluated again
+            for seed in seeds:
+                source = measured.get(f"t3-{j10['env']}-{j10['row']}-s{seed}")
+                if source is None or not Path(source).is_dir():
+                    print(f"skip (no trained t3-{j10['env']}-{j10['row']}-s{seed} run here): {cell}-s{seed}",
+                          flush=True)
+                    continue
+                row = evaluate_rho(cell, seed, Path(source), args.budget)
+                with log_path.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                measured[row["name"]] = source
+                print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}", flush=True)
             continue
         run_dir = runs_dir / f"{cell}-s{'-'.join(map(str, seeds))}"
         if run_dir.exists():
@@ -161,6 +307,7 @@ def main(argv=None) -> int:
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"))
             with log_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
+            measured[row["name"]] = row["run_dir"]
             done_dirs.append(run_dir / f"s{seed}")
             print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}  "
                   f"({len(seeds)} seeds trained together in {train_s:.1f} s)", flush=True)
