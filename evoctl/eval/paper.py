@@ -5,6 +5,13 @@ returns and Table 25 training minutes alongside), Table 4 and Table 5.
 Rows are keyed by `benchmarks/reproduce.py`'s cell names and listed in the paper's row order; a row's values follow
 the columns of its table (`TABLE3_ENVS`, `TABLE5_KP`). The paper prints `0.0±0.0` for Random's R and its return
 (Table 24), and 0 for Random's training time (Table 25): placeholders, not measurements.
+
+The appendix J ablations' R, for the environments `ABLATION_ENVS` (a row's values in that order): Table 8 (J.1,
+beta_NN trained by PPO: its baselines and its "Ablation: EvoControl" rows), Tables 10-14 (J.3.1, equal low-level env
+steps) and 15-19 (J.3.2, equal sequential steps), one per es_pop_size, and Tables 26-27 (J.8, rho trained by
+neuroevolution: A "1M rho steps", B "same as EvoControl low-level"; the paper prints no EvoControl rows for B, and
+J.10's Figures 24-25 print single-episode returns only). Copied as printed, misprints included (Table 13's
+direct-torque row reads shifted by one column; Table 26's Ant torque_lf reads 63.7±0.07 where Table 27 prints 63±7.07).
 """
 
 from __future__ import annotations
@@ -194,4 +201,215 @@ TABLE25_MINUTES = {
         "12.8±0.124", "22.3±0.162", "14.8±0.175", "20.5±0.479", "73.2±0.733", "8.39±0.0537", "6.93±0.0197", "29.2±1.25",
         "5.72±0.151", "4.59±0.0536", "25.7±0.0329",
     ),
+}
+
+
+# --- appendix J's ablations ---------------------------------------------------------------------------------------
+ABLATION_ENVS = ("ant", "halfcheetah", "reacher1d")  # the columns copied from Tables 8, 10-19, 26 and 27
+J3_POP_SIZES = (16, 32, 64, 128, 256)
+J3_1_TABLES = dict(zip(J3_POP_SIZES, (10, 11, 12, 13, 14)))  # es_pop_size -> its table number
+J3_2_TABLES = dict(zip(J3_POP_SIZES, (15, 16, 17, 18, 19)))
+
+# Table 8 (J.1): the baselines as Table 3, and EvoControl with beta_NN trained by PPO ("Ablation: EvoControl (...)").
+TABLE8_R = {
+    "pd_position": ("100±6.56", "61.2±0.441", "85.2±2.87"),
+    "pd_delta": ("2.4±1.91", "2.76±0.0888", "15.2±7.6"),
+    "pd_int_velocity": ("3.59±1.78", "2.46±0.0932", "0±0"),
+    "random": ("0±0", "0±0", "0±0"),
+    "torque_hf": ("0±0", "17.2±0.316", "45.3±6.74"),
+    "torque_lf": ("54.5±7.15", "100±1.21", "100±1.94"),
+    "evocontrol-full_state": ("16.4±59.6", "25.5±53.6", "80.1±31.5"),
+    "evocontrol-residual_state": ("12±49.7", "41.3±69.2", "101±7.8"),
+    "evocontrol-target_proprio": ("0±0", "25.5±34.6", "62.3±85.1"),
+    "evocontrol-target": ("0±0", "17.8±16.7", "15.5±33.5"),
+    "evocontrol-delta_position": ("0±0", "2.88±1.86", "5.07±10.6"),
+}
+# Tables 10-14 (J.3.1) and 15-19 (J.3.2), by es_pop_size.
+TABLE10_14_R = {
+    16: {
+        "pd_position": ("100±1.75", "62.1±0.115", "86±0.672"),
+        "pd_delta": ("4.11±0.503", "2.84±0.022", "18.6±1.74"),
+        "pd_int_velocity": ("2.05±0.504", "2.53±0.0229", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "24.1±0.233", "72.6±1.21"),
+        "torque_lf": ("46.5±1.42", "100±0.359", "100±0.504"),
+        "evocontrol-full_state": ("145±2.51", "89.7±0.661", "106±0.183"),
+        "evocontrol-residual_state": ("124±2.45", "125±0.595", "105±0.227"),
+        "evocontrol-target_proprio": ("148±2.81", "99.2±0.719", "106±0.18"),
+        "evocontrol-target": ("141±2.79", "106±0.993", "103±0.29"),
+        "evocontrol-learned_gains": ("79.8±2.43", "52.3±0.487", "97.9±0.449"),
+        "evocontrol-delta_position": ("139±2.81", "99.2±0.85", "102±0.337"),
+    },  # Table 10
+    32: {
+        "pd_position": ("100±1.23", "59.6±0.195", "86.3±0.645"),
+        "pd_delta": ("3.42±0.447", "2.72±0.0204", "18.5±1.72"),
+        "pd_int_velocity": ("4.62±0.453", "2.45±0.0214", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "44.3±0.269", "77.1±1.13"),
+        "torque_lf": ("42.9±1.15", "100±0.257", "100±0.475"),
+        "evocontrol-full_state": ("158±2.4", "143±0.502", "106±0.17"),
+        "evocontrol-residual_state": ("158±2.18", "112±0.433", "105±0.269"),
+        "evocontrol-target_proprio": ("152±2.39", "120±0.848", "106±0.165"),
+        "evocontrol-target": ("154±2.33", "103±0.521", "104±0.219"),
+        "evocontrol-learned_gains": ("104±2.31", "67.1±0.518", "102±0.31"),
+        "evocontrol-delta_position": ("161±2.53", "105±0.707", "102±0.316"),
+    },  # Table 11
+    64: {
+        "pd_position": ("100±5.17", "66±0.555", "88.7±2.6"),
+        "pd_delta": ("4.93±1.67", "2.88±0.0891", "27.9±7.48"),
+        "pd_int_velocity": ("5.94±1.8", "2.59±0.0938", "9.58±7.72"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "44±0.794", "81.1±4.24"),
+        "torque_lf": ("70.4±6.52", "100±1.22", "100±1.79"),
+        "evocontrol-full_state": ("188±12", "165±1.15", "104±2.14"),
+        "evocontrol-residual_state": ("152±117", "166±16.9", "104±2.07"),
+        "evocontrol-target_proprio": ("183±69.2", "135±11.1", "104±2.23"),
+        "evocontrol-target": ("201±27.5", "164±10.6", "103±3.2"),
+        "evocontrol-learned_gains": ("103±23.1", "90±20.6", "102±4.85"),
+        "evocontrol-delta_position": ("168±29.9", "123±75.2", "99.9±7.07"),
+    },  # Table 12
+    128: {
+        "pd_position": ("100±9.19", "73.2±0.419", "86±2.76"),
+        "pd_delta": ("3.33±2.59", "3.12±0.101", "19.9±7.52"),
+        "pd_int_velocity": ("8.12±2.69", "2.82±0.107", "0.651±7.83"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("24.6±15.4", "65.5±2.2", "41.1±1.75"),
+        "torque_lf": ("53.9±7.67", "100±1.74", "100±1.53"),
+        "evocontrol-full_state": ("328±88.2", "148±68.4", "105±2.23"),
+        "evocontrol-residual_state": ("197±40.1", "191±33", "104±6.29"),
+        "evocontrol-target_proprio": ("274±75.2", "202±14.7", "105±2.33"),
+        "evocontrol-target": ("313±6.88", "204±2.9", "104±1.27"),
+        "evocontrol-learned_gains": ("242±90.9", "116±1.47", "103±5.11"),
+        "evocontrol-delta_position": ("296±14.1", "151±50", "95.6±19.8"),
+    },  # Table 13
+    256: {
+        "pd_position": ("100±5.67", "60±0.402", "85.4±2.66"),
+        "pd_delta": ("3±1.86", "2.71±0.0777", "21.9±7.31"),
+        "pd_int_velocity": ("6.16±1.79", "2.46±0.0836", "3.33±7.57"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("28.7±13.2", "62.2±1.3", "83.4±3.99"),
+        "torque_lf": ("52.4±5.84", "100±0.992", "100±1.34"),
+        "evocontrol-full_state": ("302±40.8", "144±17.5", "103±2.1"),
+        "evocontrol-residual_state": ("138±28.7", "162±22.8", "103±2.89"),
+        "evocontrol-target_proprio": ("281±39.5", "130±7.09", "103±2.14"),
+        "evocontrol-target": ("241±42.1", "150±19.8", "102±2.93"),
+        "evocontrol-learned_gains": ("197±86.2", "96.3±13.9", "102±2.65"),
+        "evocontrol-delta_position": ("257±50.6", "116±23.7", "95±15"),
+    },  # Table 14
+}
+TABLE15_19_R = {
+    16: {
+        "pd_position": ("100±7.29", "69.3±0.723", "85±2.93"),
+        "pd_delta": ("4.81±1.78", "3.14±0.101", "15.2±7.6"),
+        "pd_int_velocity": ("4.8±1.82", "2.8±0.106", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "19.3±0.355", "45.3±6.74"),
+        "torque_lf": ("55.6±6.39", "100±2.73", "100±1.94"),
+        "evocontrol-full_state": ("116±62.6", "104±22", "105±3.31"),
+        "evocontrol-residual_state": ("163±118", "153±55", "105±2.39"),
+        "evocontrol-target_proprio": ("121±54.9", "92.1±20.7", "106±2.39"),
+        "evocontrol-target": ("129±78.2", "115±59.4", "104±4.91"),
+        "evocontrol-learned_gains": ("46.8±54.2", "58.6±8.22", "97.3±1.76"),
+        "evocontrol-delta_position": ("117±33.8", "104±57.3", "99.7±3.16"),
+    },  # Table 15
+    32: {
+        "pd_position": ("100±5.89", "60.8±0.558", "85±2.93"),
+        "pd_delta": ("2.14±1.8", "2.77±0.0891", "15.2±7.6"),
+        "pd_int_velocity": ("1.82±1.66", "2.47±0.0937", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "16.9±0.325", "45.3±6.74"),
+        "torque_lf": ("45.1±4.76", "100±1.7", "100±1.94"),
+        "evocontrol-full_state": ("150±46.9", "147±10", "105±1.89"),
+        "evocontrol-residual_state": ("155±102", "121±11.3", "105±3.69"),
+        "evocontrol-target_proprio": ("156±33.6", "111±49.3", "106±2.35"),
+        "evocontrol-target": ("164±56.5", "116±2.59", "105±0.546"),
+        "evocontrol-learned_gains": ("86.3±84.9", "59.9±11.8", "102±4.43"),
+        "evocontrol-delta_position": ("156±78.1", "101±35.5", "102±9.45"),
+    },  # Table 16
+    64: {
+        "pd_position": ("100±5.05", "64.2±0.518", "85±2.93"),
+        "pd_delta": ("3.6±1.66", "2.9±0.0928", "15.2±7.6"),
+        "pd_int_velocity": ("4±1.56", "2.57±0.0976", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "18.2±0.332", "45.3±6.74"),
+        "torque_lf": ("48.2±5.32", "100±1.64", "100±1.94"),
+        "evocontrol-full_state": ("175±5.49", "163±6.17", "106±2.17"),
+        "evocontrol-residual_state": ("143±73.5", "163±32.4", "105±3.87"),
+        "evocontrol-target_proprio": ("183±124", "126±57.2", "106±2.3"),
+        "evocontrol-target": ("180±67.6", "176±12.8", "105±3.25"),
+        "evocontrol-learned_gains": ("107±26.7", "91.2±24.8", "104±1.37"),
+        "evocontrol-delta_position": ("180±18.7", "117±25.1", "101±7.19"),
+    },  # Table 17
+    128: {
+        "pd_position": ("100±5.68", "67.5±0.452", "85.2±2.87"),
+        "pd_delta": ("3.75±1.68", "3.04±0.0975", "15.2±7.6"),
+        "pd_int_velocity": ("1.81±1.6", "2.7±0.103", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "18.8±0.359", "45.3±6.74"),
+        "torque_lf": ("36.8±4.92", "100±2.11", "100±1.94"),
+        "evocontrol-full_state": ("258±60.9", "124±13.1", "106±2.28"),
+        "evocontrol-residual_state": ("166±86.1", "180±23.9", "104±5.95"),
+        "evocontrol-target_proprio": ("241±45.1", "198±4.9", "106±2.07"),
+        "evocontrol-target": ("218±53.3", "197±5.49", "105±1.27"),
+        "evocontrol-learned_gains": ("165±85.1", "107±10.1", "104±5.15"),
+        "evocontrol-delta_position": ("216±20.1", "125±27", "95.9±21.7"),
+    },  # Table 18
+    256: {
+        "pd_position": ("100±6.25", "63.2±0.599", "85±2.93"),
+        "pd_delta": ("2.57±1.74", "2.86±0.092", "15.2±7.6"),
+        "pd_int_velocity": ("2.46±1.51", "2.55±0.0967", "0±0"),
+        "random": ("0.0±0.0", "0.0±0.0", "0.0±0.0"),
+        "torque_hf": ("0±0", "18±0.353", "45.3±6.74"),
+        "torque_lf": ("63±7.07", "100±1.54", "100±1.94"),
+        "evocontrol-full_state": ("285±52.7", "161±19.5", "106±2.16"),
+        "evocontrol-residual_state": ("161±49.5", "188±1.91", "105±2.97"),
+        "evocontrol-target_proprio": ("293±108", "134±21.4", "106±2.18"),
+        "evocontrol-target": ("248±25.5", "165±31.1", "105±2.87"),
+        "evocontrol-learned_gains": ("214±12.7", "111±11.2", "105±2.67"),
+        "evocontrol-delta_position": ("281±76.8", "141±31.4", "97.4±15.4"),
+    },  # Table 19
+}
+# Tables 26 (the baselines) and 27 (EvoControl) (J.8): rho trained by PPO ("ppo", as Table 3) or by neuroevolution,
+# version "a" (1M rho steps) or "b" (EvoControl's low-level ES sizes; Table 27 has no such rows).
+TABLE26_R = {
+    "ppo": {
+        "pd_position": ("100±6.25", "83.2±0.599", "85±2.93"),
+        "pd_delta": ("2.57±1.74", "2.86±0.092", "15.2±7.6"),
+        "pd_int_velocity": ("2.46±1.51", "2.55±0.0967", "0±0"),
+        "random": ("0±0.0", "0±0.0", "0±0.0"),
+        "torque_hf": ("0±0", "18±0.353", "45.3±6.74"),
+        "torque_lf": ("63.7±0.07", "100±1.54", "100±1.94"),
+    },
+    "a": {
+        "pd_position": ("136±1.02", "52.5±0.881", "86.7±0.179"),
+        "pd_delta": ("36.1±0.185", "4.88±0.0062", "12.2±0.83"),
+        "pd_int_velocity": ("138±2.31", "67.6±0.85", "59.7±0.899"),
+        "random": ("0±0.0", "0±0.0", "0±0.0"),
+        "torque_hf": ("224±2.01", "135±0.509", "104±0.17"),
+        "torque_lf": ("195±3.12", "119±0.556", "105±0.113"),
+    },
+    "b": {
+        "pd_position": ("220±0.745", "52.5±0.881", "86.7±0.179"),
+        "pd_delta": ("36.2±0.172", "4.88±0.0062", "12.2±0.83"),
+        "pd_int_velocity": ("82.7±1.97", "67.6±0.85", "59.7±0.899"),
+        "random": ("0±0.0", "0±0.0", "0±0.0"),
+        "torque_hf": ("288±3.08", "135±0.509", "104±0.17"),
+        "torque_lf": ("223±1.56", "119±0.556", "105±0.113"),
+    },
+}
+TABLE27_R = {
+    "ppo": {
+        "evocontrol-full_state": ("368±73.2", "157±18.3", "106±2.75"),
+        "evocontrol-residual_state": ("182±16.1", "182±6.31", "104±3.42"),
+        "evocontrol-target_proprio": ("319±35.1", "168±14.7", "105±4.71"),
+        "evocontrol-target": ("293±87", "162±23.5", "105±1.65"),
+        "evocontrol-learned_gains": ("266±104", "113±10.5", "105±2.45"),
+        "evocontrol-delta_position": ("362±47.7", "133±34.6", "99±12.7"),
+    },
+    "a": {
+        "evocontrol-full_state": ("151±42.9", "134±6.93", "42.2±56.3"),
+        "evocontrol-residual_state": ("136±135", "99.4±21.3", "2.98±2.12"),
+        "evocontrol-target_proprio": ("130±13.9", "151±32.5", "7.38±17.6"),
+        "evocontrol-target": ("135±7.57", "101±1.9", "76±40.1"),
+    },
 }
