@@ -44,6 +44,11 @@ TABLE_TITLES = {
 }
 NOT_RUN = "not run"
 _PREFIX = re.compile(r"^t(?P<table>[345])-(?P<env>[a-z0-9_]+)(?:-kp(?P<kp>.+?))?(?:-(?P<kd>kd[a-z0-9_]+))?$")
+# Appendix J's cells (benchmarks/reproduce.py's plan_ablations): j1-ENV, j3-1-ENV-popP, j3-2-ENV-popP, j8a-ENV,
+# j8b-ENV, j10-ENV-rho_random|rho_zero.
+_ABLATION = re.compile(r"^(?:(?P<j1>j1)|(?P<j3>j3-[12])|j8(?P<j8>[ab])|(?P<j10>j10))-(?P<env>[a-z0-9_]+)"
+                       r"(?:-pop(?P<pop>\d+)|-(?P<rho>rho_[a-z]+))?$")
+ABLATION_TABLES = ("j1", "j3-1", "j3-2", "j8", "j10")
 
 
 class ResultsError(ValueError):
@@ -58,6 +63,7 @@ class CellKey:
     row: str  # paper.ROWS' names
     kp: float | None = None  # Table 5's column; None in Tables 3-4 and for the Kp-free methods
     kd: str | None = None  # Table 5: PAPER_KD, None (Kd derived from Kp) or another tag
+    col: str | None = None  # an ablation's column: J.3's `popP`, J.8's version `a`/`b`, J.10's `rho_random`/`rho_zero`
 
     @property
     def paper_definition(self) -> bool:
@@ -118,31 +124,57 @@ def parse_row(rec: dict) -> tuple[CellKey, str, Run]:
         if not name.endswith(suffix):
             raise ResultsError(f"{name}: the name does not end in {suffix!r} (its method, variant and seed)")
         m = _PREFIX.match(name[: -len(suffix)])
-        if m is None:
-            raise ResultsError(f"{name}: not a reproduce.py cell name (t3-ENV-..., t4-..., t5-ENV-kpKP-...)")
-        table, env = m["table"], m["env"]
+        a = None if m else _ABLATION.match(name[: -len(suffix)])
+        if m is None and a is None:
+            raise ResultsError(f"{name}: not a reproduce.py cell name (t3-ENV-..., t4-..., t5-ENV-kpKP-..., "
+                               "j1-ENV-..., j3-1-ENV-popP-...)")
+        table, env = (m["table"], m["env"]) if m else (_ablation_table(a), a["env"])
         if env != rec["env"]:
             raise ResultsError(f"{name}: env {rec['env']!r} in the row")
         kp = kd = None
+        if a is not None:
+            col = _ablation_col(a, name, rec, method)
+            if table == "j10" and rec.get("rho", "trained") != col.removeprefix("rho_"):
+                raise ResultsError(f"{name}: evaluated with rho {rec.get('rho', 'trained')!r}")
+            return CellKey(table, env, row, col=col), budget, _run(rec, name, seed, method)
         if table == "5" and method not in KP_FREE:
             if m["kp"] is None:
                 raise ResultsError(f"{name}: a Table 5 cell without its Kp")
             kp, kd = float(m["kp"]), m["kd"]
-        zero_main = method == "evocontrol" and (rec.get("final_alpha") in ("zero", 0) or rec.get("alpha") == 0)
-        main = _returns(rec["returns"], name)
-        zero = main if zero_main else None
-        if method == "evocontrol" and rec.get("alpha_zero") and zero is None:
-            zero = _returns(rec["alpha_zero"]["returns"], f"{name} alpha_zero")
-        run = Run(name=name, seed=seed, device=str(rec.get("device", "unknown")),
-                  train_wall_s=float(rec["train_wall_s"]) if rec.get("train_wall_s") is not None else None,
-                  seeds_together=int(rec.get("seeds_together") or 1),
-                  alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
-                  returns=None if zero_main else main, zero=zero)
+        run = _run(rec, name, seed, method)
     except KeyError as e:
         raise ResultsError(f"{name}: no {e.args[0]!r} field") from None
     except (TypeError, ValueError) as e:
         raise ResultsError(f"{name}: {e}") from None
     return CellKey(table, env, row, kp, kd), budget, run
+
+
+def _run(rec: dict, name: str, seed: int, method: str) -> Run:
+    """One row's evaluations (an EvoControl row's α = 0 one too, where it has it)."""
+    zero_main = method == "evocontrol" and (rec.get("final_alpha") in ("zero", 0) or rec.get("alpha") == 0)
+    main = _returns(rec["returns"], name)
+    zero = main if zero_main else None
+    if method == "evocontrol" and rec.get("alpha_zero") and zero is None:
+        zero = _returns(rec["alpha_zero"]["returns"], f"{name} alpha_zero")
+    return Run(name=name, seed=seed, device=str(rec.get("device", "unknown")),
+              train_wall_s=float(rec["train_wall_s"]) if rec.get("train_wall_s") is not None else None,
+              seeds_together=int(rec.get("seeds_together") or 1),
+              alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
+              returns=None if zero_main else main, zero=zero)
+
+
+def _ablation_table(a: re.Match) -> str:
+    return "j1" if a["j1"] else a["j3"] or ("j8" if a["j8"] else "j10")
+
+
+def _ablation_col(a: re.Match, name: str, rec: dict, method: str) -> str | None:
+    table = _ablation_table(a)
+    needs = {"j3-1": "pop", "j3-2": "pop", "j10": "rho"}.get(table)
+    if needs and a[needs] is None:
+        raise ResultsError(f"{name}: a {table} cell without its {'popP' if needs == 'pop' else 'rho_RHO'}")
+    if table == "j1" and method != "evocontrol":
+        raise ResultsError(f"{name}: J.1 trains EvoControl's beta_NN, not {method}")
+    return f"pop{a['pop']}" if a["pop"] else a["rho"] or a["j8"]
 
 
 def read_rows(paths: Iterable[Path]) -> list[dict]:
@@ -529,18 +561,22 @@ def render_blocks(rows: Iterable[dict], budgets: Iterable[str] | None = None) ->
     rows = list(rows)
     cells = build_cells(rows)
     budgets = sorted(set(budgets) if budgets is not None else {b for b, _ in cells})
-    return {block_id(b, t): table_markdown(build_table(t, b, cells)) for b in budgets for t in TABLES}
+    blocks = {block_id(b, t): table_markdown(build_table(t, b, cells)) for b in budgets for t in TABLES}
+    blocks.update({f"{b}-{t}": ablation_markdown(t, b, cells) for b in budgets for t in ABLATION_TABLES})
+    return blocks
 
 
 def render_document(rows: Iterable[dict], sources: list[str], budgets: Iterable[str] | None = None) -> str:
     blocks = render_blocks(rows, budgets)
-    out = ["# Tables 3-5 as measured", "",
+    out = ["# Tables 3-5 and the appendix J ablations as measured", "",
            "Generated by `benchmarks/tables.py` from " + ", ".join(f"`{s}`" for s in sources) + ".", "",
            EXPLANATION, ""]
-    for budget in sorted({k.rsplit("-table", 1)[0] for k in blocks}):
+    for budget in sorted({k.rsplit("-table", 1)[0] for k in blocks if "-table" in k}):
         out += [f"## Budget `{budget}`", ""]
         for t in TABLES:
             out += [f"### {TABLE_TITLES[t]}", "", blocks[block_id(budget, t)]]
+        for t in ABLATION_TABLES:
+            out += [f"### {ABLATION_TITLES[t]}", "", blocks[f"{budget}-{t}"]]
     return "\n".join(out)
 
 
@@ -554,3 +590,185 @@ def fill_blocks(text: str, blocks: dict[str, str]) -> str:
     if unknown:
         raise ResultsError(f"no table for the block(s) {', '.join(unknown)} (known: {', '.join(sorted(blocks))})")
     return _BLOCK.sub(lambda m: m.group(1) + blocks[m["id"]].rstrip("\n") + "\n" + m.group(4), text)
+
+
+# --- appendix J's ablations ---------------------------------------------------------------------------------------
+# Each ablation table sets its cells beside the Table 3 cells of the same budget and env they are scored against:
+# R's 0 is Table 3's Random (no ablation changes a random policy); R's 100 the best of Table 3's non-EvoControl rows
+# (J.1, J.8, J.10: the paper normalises those tables on its main baselines), or, in J.3, of the baselines retrained
+# under that column's budget (the paper's Tables 10-19 normalise each on its own rows).
+ABLATION_TITLES = {
+    "j1": "Table 8 (J.1): β_NN trained by PPO instead of neuroevolution",
+    "j3-1": "Tables 10-14 (J.3.1): equal low-level env steps, by es_pop_size",
+    "j3-2": "Tables 15-19 (J.3.2): equal sequential low-level env steps, by es_pop_size",
+    "j8": "Tables 26-27 (J.8): ρ trained by neuroevolution (PGPE) instead of PPO",
+    "j10": "Figures 24-25 (J.10): EvoControl's trained β_NN under a random or zero ρ",
+}
+BASELINE_ROWS = ("pd_position", "pd_delta", "pd_int_velocity", "random", "torque_hf", "torque_lf")
+J1_ROWS = ("evocontrol-full_state", "evocontrol-residual_state", "evocontrol-target_proprio", "evocontrol-target",
+           "evocontrol-delta_position")  # Table 8's
+EVO_ROWS = tuple(r for r in paper.ROWS if r.startswith("evocontrol"))
+J8_EVO_ROWS = J1_ROWS[:4]  # Table 27's
+J8_VERSIONS = {"a": "ρ by PGPE, 1M ρ steps (A)", "b": "ρ by PGPE, EvoControl's low-level ES sizes (B)"}
+J10_VARIANTS = ("evocontrol-full_state", "evocontrol-target")  # Figures 24 and 25
+J10_RHOS = {"rho_random": "random ρ (a_k ~ U[-1, 1])", "rho_zero": "zero ρ (a_k = 0)"}
+
+
+@dataclass(frozen=True)
+class AblationLine:
+    label: str
+    key: CellKey
+    cell: Cell | None
+    paper_r: str | None  # the paper's printed R, or None where it prints none
+
+    @property
+    def stats(self) -> Stats | None:
+        return self.cell.stats(False) if self.cell else None
+
+
+@dataclass
+class AblationSection:
+    title: str
+    env: str
+    lines: list[AblationLine]
+    ref: Reference
+
+    @property
+    def measured(self) -> bool:
+        return any(ln.cell is not None and ln.key.table != "3" for ln in self.lines)
+
+
+def _paper_ablation(values: dict | None, row: str, env: str) -> str | None:
+    if not values or row not in values or env not in paper.ABLATION_ENVS:
+        return None
+    return values[row][paper.ABLATION_ENVS.index(env)]
+
+
+def _base_label(row: str) -> str:
+    return Line(CellKey("3", "", row), False, None).label
+
+
+def build_ablation(table: str, budget: str, cells: dict[tuple[str, CellKey], Cell]) -> list[AblationSection]:
+    """An ablation table's sections (an env, or an env and a column), every paper row in each ("not run" where the
+    jsonl has no cell), the Reacher 1D sections always and another env's only where it has an ablation cell."""
+    own = {k: c for (b, k), c in cells.items() if b == budget}
+
+    def t3(env, row):
+        return own.get(CellKey("3", env, row))
+
+    envs = ["reacher1d"] + sorted({k.env for k in own if k.table == table} - {"reacher1d"})
+    sections = []
+    for env in envs:
+        t3_ref = reference([c for k, c in own.items() if k.table == "3" and k.env == env])
+        base = [AblationLine(_base_label(r) + " (Table 3 cell)", CellKey("3", env, r), t3(env, r), p)
+                for r, p in ((r, _paper_ablation(paper.TABLE8_R if table == "j1" else paper.TABLE26_R["ppo"]
+                                                 if table == "j8" else None, r, env)) for r in BASELINE_ROWS)]
+        if table == "j1":
+            full = "evocontrol-full_state"
+            lines = base + [AblationLine(_base_label(full) + ", β_NN by PGPE (Table 3 cell)", CellKey("3", env, full),
+                                         t3(env, full), paper.TABLE3_R[full][paper.TABLE3_ENVS.index(env)]
+                                         if env in paper.TABLE3_ENVS else None)]
+            lines += [AblationLine(_base_label(r) + ", β_NN by PPO", CellKey("j1", env, r), own.get(CellKey("j1", env, r)),
+                                   _paper_ablation(paper.TABLE8_R, r, env)) for r in J1_ROWS]
+            sections.append(AblationSection(ENV_LABELS.get(env, env), env, lines, t3_ref))
+        elif table in ("j3-1", "j3-2"):
+            printed = paper.TABLE10_14_R if table == "j3-1" else paper.TABLE15_19_R
+            numbers = paper.J3_1_TABLES if table == "j3-1" else paper.J3_2_TABLES
+            pops = sorted(set(paper.J3_POP_SIZES) | {int(k.col[3:]) for k in own if k.table == table and k.env == env})
+            for pop in pops:
+                col = f"pop{pop}"
+                keys = [CellKey("3", env, "random")] + [CellKey(table, env, r, col=col) for r in BASELINE_ROWS
+                                                        if r != "random"] + [CellKey(table, env, r, col=col)
+                                                                             for r in EVO_ROWS]
+                lines = [AblationLine(_base_label(k.row) + (" (Table 3 cell)" if k.table == "3" else ""), k, own.get(k),
+                                      _paper_ablation(printed.get(pop), k.row, env)) for k in keys]
+                ref = reference([ln.cell for ln in lines if ln.cell is not None])
+                number = f" (Table {numbers[pop]})" if pop in numbers else ""
+                sections.append(AblationSection(f"{ENV_LABELS.get(env, env)}, es_pop_size = {pop}{number}", env,
+                                                lines, ref))
+        elif table == "j8":
+            lines = list(base)
+            for v, what in J8_VERSIONS.items():
+                lines += [AblationLine(f"{_base_label(r)}, {what}", CellKey("j8", env, r, col=v),
+                                       own.get(CellKey("j8", env, r, col=v)),
+                                       _paper_ablation(paper.TABLE26_R.get(v), r, env)
+                                       or _paper_ablation(paper.TABLE27_R.get(v), r, env))
+                          for r in (*(r for r in BASELINE_ROWS if r != "random"), *J8_EVO_ROWS)]
+            sections.append(AblationSection(ENV_LABELS.get(env, env), env, lines, t3_ref))
+        else:  # j10: no printed values (the figures show one episode each)
+            lines = [base[BASELINE_ROWS.index("random")]]
+            for r in J10_VARIANTS:
+                lines.append(AblationLine(_base_label(r) + ", trained ρ (Table 3 cell)", CellKey("3", env, r),
+                                          t3(env, r), None))
+                lines += [AblationLine(f"{_base_label(r)}, {what}", CellKey("j10", env, r, col=col),
+                                       own.get(CellKey("j10", env, r, col=col)), None)
+                          for col, what in J10_RHOS.items()]
+            sections.append(AblationSection(ENV_LABELS.get(env, env), env, lines, t3_ref))
+    return sections
+
+
+def _section_ref_text(s: AblationSection) -> str:
+    ref = s.ref
+    if not ref.normalized:
+        return f"Not normalised ({ref.reason}): R is n/a, compare the returns."
+    best = _base_label(ref.best.row) + (" (Table 3 cell)" if ref.best.table == "3" else "")
+    return (f"R = 0 at {method_label('random', None)} (Table 3 cell, mean return {fmt(ref.random_return, 4)}), 100 "
+            f"at {best} (mean return {fmt(ref.best_return, 4)}).")
+
+
+def _ablation_summary(sections: list[AblationSection]) -> str:
+    """J.3's layout, as the paper's tables side by side: rows x es_pop_size columns of R, the paper's beneath."""
+    head = ["Same PPO high-level alg. ρ with a low-level policy β of"] + [s.title for s in sections]
+    out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(sections)]
+    for i, ln0 in enumerate(sections[0].lines):
+        ours = []
+        for s in sections:
+            st = s.lines[i].stats
+            ours.append(NOT_RUN if st is None else _r_text(st, s.ref)[0] if s.ref.normalized
+                        else f"{fmt(st.mean, 4)} (return)")
+        out.append(f"| {ln0.label} | " + " | ".join(ours) + " |")
+        out.append("| ↳ paper | " + " | ".join(_paper(s.lines[i].paper_r) for s in sections) + " |")
+    return "\n".join(out) + "\n"
+
+
+def ablation_markdown(table: str, budget: str, cells: dict[tuple[str, CellKey], Cell]) -> str:
+    """An ablation table: J.3's summary of every es_pop_size column per env first; then each section with an
+    ablation cell measured (and Reacher 1D's always, but in J.3) in detail, ours beside the paper's R."""
+    sections = build_ablation(table, budget, cells)
+    devices = sorted({r.device for s in sections for ln in s.lines if ln.cell for r in ln.cell.runs})
+    caption = (f"Budget `{budget}`; " + (f"devices: {', '.join(device_label(d) for d in devices)}." if devices
+                                         else "nothing run yet."))
+    if table == "j10":
+        caption += (" The paper prints no values for J.10 (its figures show one evaluation episode each): the "
+                    "paper's R column is empty.")
+    parts = [_wrap(caption), ""]
+    j3 = table.startswith("j3")
+    if j3:
+        for env in dict.fromkeys(s.env for s in sections):
+            mine = [s for s in sections if s.env == env]
+            if env == "reacher1d" or any(s.measured for s in mine):
+                parts.append(_ablation_summary(mine))
+    unrun = []
+    for s in sections:
+        if not s.measured and (j3 or s.env != "reacher1d"):
+            unrun.append(s.title)
+            continue
+        parts += [_wrap(f"**{s.title}**. {_section_ref_text(s)}"), ""]
+        head = ["Same PPO high-level alg. ρ with a low-level policy β of (unless the row says)", "R ± 95 % CI",
+                "R, 95 % CI across seeds", "mean return ± 95 % CI", "seeds", "episodes", "train wall time",
+                "paper's R"]
+        out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+        for ln in s.lines:
+            st = ln.stats
+            if st is None:
+                cols = [NOT_RUN if ln.cell is None else "not evaluated"] + ["—"] * 5
+            else:
+                r_pooled, r_seeds = _r_text(st, s.ref)
+                seeds = f"{st.seeds}" + (f" ({st.runs} runs)" if st.runs != st.seeds else "")
+                wall = "evaluation only" if ln.key.table == "j10" else _wall(st)
+                cols = [r_pooled, r_seeds, f"{fmt(st.mean, 4)} ± {fmt(st.ci95)}", seeds, str(st.episodes), wall]
+            out.append(f"| {ln.label} | " + " | ".join(cols + [_paper(ln.paper_r)]) + " |")
+        parts.append("\n".join(out) + "\n")
+    if unrun:
+        parts.append(_wrap(f"No ablation cell run yet in: {'; '.join(unrun)}.") + "\n")
+    return "\n".join(parts)
