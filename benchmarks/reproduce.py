@@ -164,11 +164,8 @@ def plan_table3(only: list[str] | None, envs: list[str] | None = None):
     return jobs
 
 
-def plan(table: str, only: list[str] | None, kps: list[float] | None = None, envs: list[str] | None = None,
-         pop_sizes: list[int] | None = None, budget: str = "paper"):
+def plan(table: str, only: list[str] | None, kps: list[float] | None = None, envs: list[str] | None = None):
     """(cell, overrides) in priority order; each cell trains all its seeds together (one run, `seeds`)."""
-    if table == "ablations" or table in ABLATIONS:
-        return plan_ablations(ABLATIONS if table == "ablations" else [table], only, envs, pop_sizes, budget)
     jobs = plan_table3(only, envs) if table in ("3", "all") else []
     for name, ov in METHODS:
         if only and name not in only:
