@@ -711,7 +711,7 @@ def _section_ref_text(s: AblationSection) -> str:
     ref = s.ref
     if not ref.normalized:
         return f"Not normalised ({ref.reason}): R is n/a, compare the returns."
-    best = _base_label(ref.best.row) + (" (Table 3 cell)" if ref.best.table == "3" else "")
+    best = _base_label(ref.best.row) + (", a Table 3 cell" if ref.best.table == "3" else "")
     return (f"R = 0 at {method_label('random', None)} (Table 3 cell, mean return {fmt(ref.random_return, 4)}), 100 "
             f"at {best} (mean return {fmt(ref.best_return, 4)}).")
 
