@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cache_lookups import every_compile_kept, persistent_cache_lookups
 from flax import struct
 
 from evoctl.runtime import compile as aot, programs
@@ -115,7 +116,8 @@ def test_describe_refuses_a_structure_it_cannot_spell():
 
 def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cache, monkeypatch):
     """The run's four units, exported by one EvoControl and loaded by a second (as a new process would): the second
-    traces neither the PPO update nor an episode, and every output has the first one's bits."""
+    traces neither the PPO update nor an episode, JAX's persistent cache serves every one of its compiles, and every
+    output has the first one's bits."""
     from evoctl.config import load_config
     from evoctl.control.bilevel import BiLevel
     from evoctl.control.methods import build_bilevel
@@ -140,12 +142,16 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
         u.wait_for_compiles()
         return state, ppo_metrics, fitness, told, tell_metrics
 
-    first = run_units(Units(EvoControl.from_config(cfg, build_bilevel(cfg))))
+    with every_compile_kept():
+        first = run_units(Units(EvoControl.from_config(cfg, build_bilevel(cfg))))
     assert {"update", "episode_starts", "episode_return"} <= set(traced)
     traced.clear()
     second_units = Units(EvoControl.from_config(cfg, build_bilevel(cfg)))
-    second = run_units(second_units)
+    with persistent_cache_lookups() as lookups:
+        second = run_units(second_units)
     assert traced == [], "nothing of the units was traced in the warm process"
+    # A loaded program is the very module the exporting process compiled: JAX's cache serves every compile.
+    assert lookups["asked"] >= 5 and lookups["served"] == lookups["asked"], lookups
     u = second_units
     units = u.init, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
     assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
@@ -159,3 +165,66 @@ def test_a_unit_called_inside_a_trace_is_traced_into_it(cache):
     shapes = jax.eval_shape(lambda s: unit(s, 2.0), STATE)
     assert shapes[0].x.shape == (5,) and unit._compiled is None, "no program was made from tracers"
     assert same_bits(unit(STATE, 2.0), jax.jit(make_unit([]).jitted.__wrapped__)(STATE, 2.0))
+
+
+# A unit of the run's kind (a pytree state in and out, random keys, a scan), run by a fresh process set up as the CLI
+# sets itself up (evoctl's own cache directory and compile-time minimum).
+_FRESH_PROCESS = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from flax import struct
+sys.path.insert(0, "tests")
+from cache_lookups import persistent_cache_lookups
+from evoctl.runtime.compile import BackgroundCompiled
+from evoctl.runtime.environment import use_compilation_cache
+
+jax.config.update("jax_platforms", "cpu")
+use_compilation_cache()
+traced = []
+
+@struct.dataclass
+class Walk:
+    x: jax.Array
+    key: jax.Array
+
+def walk(state, scale):
+    traced.append("walk")
+    step = lambda x, k: (jnp.tanh(x + scale * jax.random.normal(k, x.shape)), jnp.sum(x))
+    x, sums = jax.lax.scan(step, state.x, jax.random.split(state.key, 8))
+    return state.replace(x=x, key=jax.random.fold_in(state.key, 1)), {"sums": sums}
+
+with persistent_cache_lookups() as lookups:
+    state = Walk(jnp.zeros(4, jnp.float32), jax.random.PRNGKey(0))
+    out = BackgroundCompiled(jax.jit(walk), "walk", lambda: "key", None)(state, jnp.float32(0.5))
+    bits = [np.asarray(a).tobytes().hex() for a in jax.tree_util.tree_leaves(out)]
+print(json.dumps({**lookups, "traced": traced, "bits": bits}))
+"""
+
+
+def test_a_second_fresh_process_compiles_nothing(tmp_path):
+    """Two fresh processes one after the other, with one cache directory (and other hash seeds): the second loads
+    the stored program and JAX's persistent cache serves every compile it asks for, so it neither traces nor compiles,
+    and computes the first one's bits."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k not in (
+        "JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "EVOCTL_COMPILATION_CACHE")}
+    env.update(XDG_CACHE_HOME=str(tmp_path), JAX_PLATFORMS="cpu", PYTHONPATH=str(root))
+
+    def fresh_process(hash_seed: str) -> dict:
+        done = subprocess.run([sys.executable, "-c", _FRESH_PROCESS], cwd=root, capture_output=True, text=True,
+                              timeout=120, env={**env, "PYTHONHASHSEED": hash_seed})
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    cold, warm = fresh_process("1"), fresh_process("2")
+    assert cold["traced"] == ["walk"] and cold["asked"] >= 1 and cold["served"] == 0, "a fresh cache compiled"
+    assert warm["traced"] == [], "the stored program ran"
+    assert warm["asked"] == cold["asked"] and warm["served"] == warm["asked"], f"cache misses: {cold} then {warm}"
+    assert warm["bits"] == cold["bits"]
+    assert len(list((tmp_path / "evoctl" / "jax" / "evoctl-programs").glob("walk-*.exported"))) == 1
