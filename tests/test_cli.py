@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -78,6 +79,8 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
     class FreshConfig:  # a process where nothing configured a cache
         jax_compilation_cache_dir = None
         jax_persistent_cache_min_compile_time_secs = 1.0  # JAX's default
+        jax_persistent_cache_enable_xla_caches = "xla_gpu_per_fusion_autotune_cache_dir"  # JAX's default
+        jax_platforms = "cuda"  # a GPU may compute: XLA's GPU caches stay
 
         def __init__(self):
             self.updates = []
@@ -94,6 +97,16 @@ def test_compilation_cache_default_respects_existing_and_off(tmp_path):
     moved = FreshConfig()
     moved.jax_compilation_cache_dir = str(tmp_path / "shared")  # JAX_COMPILATION_CACHE_DIR: the same minimum
     assert use_compilation_cache({}, moved) == moved.jax_compilation_cache_dir and moved.updates == [keep_all]
+    # One spelling per directory (JAX's keys hold it); on a CPU, keys without the directory: a moved cache still hits.
+    relative = FreshConfig()
+    relative.jax_compilation_cache_dir, relative.jax_platforms = "cache/../jax", "cpu"
+    here = os.path.realpath("jax")
+    assert use_compilation_cache({}, relative) == here and ("jax_compilation_cache_dir", here) in relative.updates
+    assert ("jax_persistent_cache_enable_xla_caches", "none") in relative.updates
+    users = FreshConfig()
+    users.jax_platforms = "cpu"
+    use_compilation_cache({"JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES": "all", "XDG_CACHE_HOME": str(tmp_path)}, users)
+    assert not any(key == "jax_persistent_cache_enable_xla_caches" for key, _ in users.updates + fresh.updates)
     chosen = FreshConfig()  # the user's own minimum is kept
     use_compilation_cache({"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1", "XDG_CACHE_HOME": str(tmp_path)}, chosen)
     assert keep_all not in chosen.updates

@@ -202,11 +202,13 @@ print(json.dumps({**lookups, "traced": traced, "bits": bits}))
 
 
 def test_a_second_fresh_process_compiles_nothing(tmp_path):
-    """Two fresh processes one after the other, with one cache directory (and other hash seeds): the second loads
-    the stored program and JAX's persistent cache serves every compile it asks for, so it neither traces nor compiles,
-    and computes the first one's bits."""
+    """Two fresh processes one after the other (other hash seeds), the second with the first's cache moved to
+    another directory: it loads the stored program and JAX's persistent cache serves every compile it asks for, so
+    it neither traces nor compiles, and it computes the first one's bits. (JAX's keys name the cache directory unless
+    `use_compilation_cache` leaves XLA's GPU caches out, as it does on a CPU.)"""
     import json
     import os
+    import shutil
     import subprocess
     import sys
     from pathlib import Path
@@ -222,9 +224,12 @@ def test_a_second_fresh_process_compiles_nothing(tmp_path):
         assert done.returncode == 0, done.stderr[-2000:]
         return json.loads(done.stdout.strip().splitlines()[-1])
 
-    cold, warm = fresh_process("1"), fresh_process("2")
+    cold = fresh_process("1")
+    shutil.move(tmp_path / "evoctl", tmp_path / "moved" / "evoctl")  # a cache restored elsewhere (CI, another mount point)
+    env["XDG_CACHE_HOME"] = str(tmp_path / "moved")
+    warm = fresh_process("2")
     assert cold["traced"] == ["walk"] and cold["asked"] >= 1 and cold["served"] == 0, "a fresh cache compiled"
     assert warm["traced"] == [], "the stored program ran"
     assert warm["asked"] == cold["asked"] and warm["served"] == warm["asked"], f"cache misses: {cold} then {warm}"
     assert warm["bits"] == cold["bits"]
-    assert len(list((tmp_path / "evoctl" / "jax" / "evoctl-programs").glob("walk-*.exported"))) == 1
+    assert len(list((tmp_path / "moved" / "evoctl" / "jax" / "evoctl-programs").glob("walk-*.exported"))) == 1

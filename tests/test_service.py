@@ -145,6 +145,10 @@ def test_workers_flag_and_actor_env(monkeypatch):
     assert gpu["XLA_FLAGS"].split() == ["--xla_gpu_exclude_nondeterministic_ops=true"]  # the driver's, as they are
     # A worker without a GPU reservation must not touch a GPU node's GPU.
     assert cpu["JAX_PLATFORMS"] == "cpu" and "JAX_PLATFORMS" not in gpu
+    # The driver's settings that enter a cache key, so an actor with the driver's flags finds its executables.
+    keyed = jax.config.jax_persistent_cache_enable_xla_caches
+    assert cpu["JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES"] == gpu["JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES"] == keyed
+    assert cpu["JAX_COMPILATION_CACHE_DIR"] == jax.config.jax_compilation_cache_dir
 
 
 def test_evoctl_leaves_xla_flags_as_the_user_set_them():

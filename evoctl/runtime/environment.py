@@ -4,8 +4,10 @@ backend and devices JAX computes on."""
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
 from collections import Counter
+from importlib import metadata
 
 import jax
 
@@ -24,12 +26,35 @@ def use_compilation_cache(environ=os.environ, config=None) -> str | None:
             return None
         base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = os.path.join(base, "evoctl", "jax")
+    # JAX's cache key holds the directory as spelled (see `_keys_without_the_cache_path`): one spelling per directory.
+    path = os.path.realpath(os.path.expanduser(path))
+    if path != config.jax_compilation_cache_dir:
         config.update("jax_compilation_cache_dir", path)
+    if _keys_without_the_cache_path(environ, config):
+        config.update("jax_persistent_cache_enable_xla_caches", "none")
     # JAX's default, untouched (a test session, or a user, may have chosen another minimum).
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in environ and \
             config.jax_persistent_cache_min_compile_time_secs == 1.0:
         config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
+
+
+def _keys_without_the_cache_path(environ, config) -> bool:
+    """Whether to turn off the GPU caches JAX keeps inside its cache directory. JAX names the directory of XLA's GPU
+    autotuning results, inside its own, in every program's compile options, and so in every cache key: a key then
+    depends on where the cache lies, and a cache copied or mounted elsewhere misses every program. Those results
+    mean nothing to the CPU backend, so where JAX can only compute on a CPU (jax_platforms is cpu, or no accelerator
+    plugin is installed) they are left out, and the key is the program's alone. Not where a GPU may compute (its
+    autotuning choices are what keep processes' bits the same, docs/performance.md), nor against the user's choice."""
+    if "JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES" in environ or \
+            config.jax_persistent_cache_enable_xla_caches != "xla_gpu_per_fusion_autotune_cache_dir":  # JAX's default
+        return False
+    platforms = (config.jax_platforms or "").lower()  # JAX_PLATFORMS, or a process's own choice
+    if platforms:
+        return platforms == "cpu"
+    accelerators = metadata.entry_points(group="jax_plugins") or importlib.util.find_spec("jax_plugins") or \
+        importlib.util.find_spec("libtpu")
+    return not accelerators
 
 
 def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
@@ -39,7 +64,8 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
     process, so N actors on N cores do not spin N thread pools each; the driver's XLA flags, as the user set them,
     so an actor compiles what the driver would; an actor that reserved no GPU runs JAX on the CPU even on a GPU
     node (else it would take GPU memory Ray gave to others). The driver's persistent compilation cache, if any, is
-    shared, so actors on its host run the executable it compiled."""
+    shared with the settings that enter its keys, so actors on its host with the driver's XLA flags (GPU actors,
+    the learner) run the executable it compiled; CPU ES workers, whose flag changes the executable, share theirs."""
     flags = os.environ.get("XLA_FLAGS", "").split()  # the driver's
     if not gpu and single_thread:
         flags.append("--xla_cpu_multi_thread_eigen=false")
@@ -50,6 +76,9 @@ def actor_env(gpu: bool, single_thread: bool = True) -> dict[str, str]:
     if cache:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
+        xla_caches = jax.config.jax_persistent_cache_enable_xla_caches  # part of every key: the driver's
+        if xla_caches is not None:
+            env["JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES"] = xla_caches
     return env
 
 
