@@ -18,7 +18,9 @@ def use_compilation_cache(environ=os.environ, config=None) -> str | None:
     kept; EVOCTL_COMPILATION_CACHE=off leaves it off; else $XDG_CACHE_HOME/evoctl/jax (~/.cache/evoctl/jax).
     Every compile is kept, the small ones too (a process compiles a couple of dozen small programs whose sum
     matters on a warm start), unless JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS says otherwise. Ray actors inherit
-    both (`actor_env`). `config` is jax.config unless a test passes a stand-in. Returns the cache directory."""
+    both (`actor_env`). The directory is written as its real path, and on a CPU its keys do not name it (a cache
+    copied or mounted elsewhere still hits: `_keys_without_the_cache_path`). `config` is jax.config unless a test
+    passes a stand-in. Returns the cache directory."""
     config = jax.config if config is None else config
     path = config.jax_compilation_cache_dir
     if not path:
