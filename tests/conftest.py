@@ -15,11 +15,13 @@ import pytest  # noqa: E402
 jax.config.update("jax_platforms", "cpu")
 _CACHE = os.environ.get("EVOCTL_JAX_CACHE", os.path.join(tempfile.gettempdir(), "evoctl-jax-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)  # `evoctl` subprocesses use it, not ~/.cache
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 from evoctl.runtime.environment import use_compilation_cache  # noqa: E402
 
-use_compilation_cache()  # the rest as the CLI sets it: one spelling of the directory, CPU keys that do not name it
+# As the CLI sets it: one spelling of the directory, CPU keys that do not name it, and every compile kept (the small
+# ones would otherwise compile again in every test process: docs/performance.md 4.6).
+use_compilation_cache()
+# `evoctl` subprocesses use it, not ~/.cache
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", jax.config.jax_compilation_cache_dir)
 
 
 @pytest.fixture(scope="session")
