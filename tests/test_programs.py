@@ -58,6 +58,7 @@ def test_a_stored_program_runs_in_a_new_process_without_tracing(cache):
     assert isinstance(out[0], Counter) and set(out[1]) == {"norm", "first"}
     assert same_bits(out, first) and same_bits(out, reference)
     assert isinstance(warm._compiled.result(), aot._FlatExecutable)
+    assert warm._compiled.result().compiled.as_text().startswith("HloModule jit_step"), "named after its unit"
 
 
 def test_background_compile_loads_the_program_without_asking_for_abstract_args(cache):

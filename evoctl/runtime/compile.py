@@ -102,10 +102,17 @@ class Once:
 class _FlatExecutable:
     """A compiled exported program (flat arrays -> flat arrays), called with and returning pytrees."""
 
-    def __init__(self, program: Program, state_treedef: Callable | None):
+    def __init__(self, program: Program, state_treedef: Callable | None, name: str = "call"):
         self.program = program
         self.state_treedef = state_treedef
-        self.compiled = jax.jit(program.exported.call).lower(*program.exported.in_avals).compile()
+
+        def unit(*leaves):
+            return program.exported.call(*leaves)
+
+        # Named after the unit (`jit_ppo_update`, not every unit's `jit_call`): JAX's compile log and cache files say
+        # which unit compiled or was found.
+        unit.__name__ = unit.__qualname__ = name
+        self.compiled = jax.jit(unit).lower(*program.exported.in_avals).compile()
 
     def __call__(self, *args):
         leaves = jax.tree_util.tree_leaves(args)
@@ -164,7 +171,7 @@ class BackgroundCompiled:
     def _finish(self, lowered):
         """XLA's compile (mostly outside the GIL)."""
         if isinstance(lowered, Program):
-            return _FlatExecutable(lowered, self.state_treedef)
+            return _FlatExecutable(lowered, self.state_treedef, self.name)
         return lowered.compile()
 
     def __call__(self, *args):
