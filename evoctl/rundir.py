@@ -127,6 +127,7 @@ class RunLock:
                 os.close(fd)
                 raise
             if lock is not None:
+                _remove_left_temp_files(d)
                 return lock
             os.close(fd)
         raise RunDirLocked(f"{d}: its lock {path} keeps changing hands; is another evoctl starting there?")
@@ -188,6 +189,17 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def _remove_left_temp_files(run_dir: Path) -> None:
+    """The half-written files a killed writer left (`atomic_write_table`'s `.NAME.XXXX.tmp`, `.config.yaml.tmp`):
+    nothing reads them, and with the run's lock held nothing else writes them."""
+    for directory in (run_dir, run_dir / "checkpoints"):
+        for tmp in directory.glob(".*.tmp"):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass  # a read-only volume: they stay, harmless
 
 
 def _read(fd: int) -> dict | None:

@@ -173,8 +173,13 @@ def test_a_stale_lock_is_taken_over_and_another_hosts_only_where_flock_tells(fin
     lock = finished / LOCK_FILE
     lock.write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid, "command": "evoctl train",
                                 "started": "2026-01-01T00:00:00+00:00"}))
+    # ... killed while it wrote a checkpoint and the metrics: the temp files go with its lock.
+    left = [finished / "checkpoints" / ".ckpt-00000016.parquet.k3x9.tmp", finished / ".metrics.parquet.a1b2.tmp"]
+    for tmp in left:
+        tmp.write_bytes(b"PAR1")
     assert main(["resume", str(finished), "--in-process"]) == 0  # a finished run: resumed at once
     assert not lock.exists()
+    assert not any(tmp.exists() for tmp in left)
     lock.write_text(json.dumps({"host": socket.gethostname(), "pid": os.getppid(), "command": "evoctl train",
                                 "started": "2026-01-01T00:00:00+00:00", "proc_start": "another boot:1"}))
     assert main(["resume", str(finished), "--in-process"]) == 0  # a live pid, but no longer the process that locked
