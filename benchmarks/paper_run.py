@@ -84,14 +84,21 @@ def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path, lo
         log.write_text(f"$ {' '.join(cmd[:1] + cmd[3:])}\n{proc.stdout}\n--- stderr ---\n{proc.stderr}")
     if proc.returncode != 0:
         raise SystemExit(f"evoctl train failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
+    return {"total_s": exited - launched, **loop_summary(run_dir, launched, exited)}
+
+
+def loop_summary(run_dir: Path, launched: float | None = None, exited: float | None = None) -> dict:
+    """Where a run's training loop spent its time, from its metrics (`unit_times`): the first PPO update and ES
+    generation (each holding its compile), the steady medians, the totals; with the process's start and exit (unix
+    seconds), the time before and after the loop too."""
     t = unit_times(run_dir)
     kinds = lambda k: [s for kind, s in t["units"] if kind == k]
     ppo, es, sections = kinds("ppo"), kinds("es"), kinds("section")
+    around = {} if launched is None else {"before_loop_s": t["loop_start_unix"] - launched,
+                                          "after_loop_s": exited - t["last_unix"]}
     return {
-        "total_s": exited - launched,
-        "before_loop_s": t["loop_start_unix"] - launched,
+        **around,
         "loop_s": t["last_unix"] - t["loop_start_unix"],
-        "after_loop_s": exited - t["last_unix"],
         "first_ppo_s": ppo[0] if ppo else None,
         "first_es_s": es[0] if es else None,
         "ppo_count": len(ppo), "ppo_median_s": statistics.median(ppo[1:]) if len(ppo) > 1 else None,

@@ -47,6 +47,9 @@ from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.seeds import seed_state
 from evoctl.training import RunGroup
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper_run import loop_summary  # noqa: E402
+
 BUDGETS = {
     "paper": [],  # the config defaults are the paper's values
     # Finishes on 2 CPU cores: the same code, 200k rho steps, 4 sections, population 64 x 4 rollouts.
@@ -290,6 +293,7 @@ def main(argv=None) -> int:
         run = RunGroup.create(run_dir, cfg)
         state = run.train()
         train_s = time.monotonic() - t
+        loop = loop_summary(run_dir)  # the seeds' units run together: one split for the cell
         for i, seed in enumerate(seeds):
             ec = EvoControl.from_config(cfg.seed_config(seed), bilevel=run.ec.bilevel)
             one = seed_state(state, i)
@@ -301,7 +305,8 @@ def main(argv=None) -> int:
             # The learning curve the seed recorded while training (eval.every): Figures 3-12 without the run dirs.
             row["curve"] = {k: v.tolist() for k, v in read_curve(run_dir / f"s{seed}").items()}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
-                       train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"))
+                       train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"),
+                       loop=loop)
             with log_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             measured[row["name"]] = row["run_dir"]
