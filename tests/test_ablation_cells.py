@@ -75,7 +75,8 @@ ROWS = [
     row("t3-reacher1d-random", "random", [-4.0, -4.0]),
     row("t3-reacher1d-pd_position", "pd_position", [-2.0, -2.0]),  # Table 3's best baseline: R 100
     row("t3-reacher1d-evocontrol-full_state", "evocontrol", [-1.0, -1.0], variant="full_state"),
-    row("j1-reacher1d-evocontrol-full_state", "evocontrol", [0.0, 0.0], variant="full_state", low_level="ppo"),
+    row("j1-reacher1d-evocontrol-full_state", "evocontrol", [0.0, 0.0], variant="full_state", low_level="ppo",
+        alpha_zero={"mean_return": -3.0, "returns": [-3.0, -3.0], "alpha": 0.0}),
     row("j3-1-reacher1d-pop16-pd_position", "pd_position", [-1.0, -1.0]),  # J.3.1's best at pop 16: its own 100
     row("j3-1-reacher1d-pop16-evocontrol-full_state", "evocontrol", [-2.5, -2.5], variant="full_state"),
     row("j10-reacher1d-rho_zero-evocontrol-full_state", "evocontrol", [-3.0, -3.0], variant="full_state", rho="zero"),
@@ -95,6 +96,10 @@ def test_ablation_tables_put_each_row_in_its_cell_beside_the_paper():
     assert s.ref.score(ppo.stats.mean) == 200.0 and ppo.paper_r == "80.1±31.5"  # Table 8's Reacher 1D column
     assert s.ref.score(j1["EvoControl (Full State), β_NN by PGPE (Table 3 cell)"].stats.mean) == 150.0
     assert j1["EvoControl (Target), β_NN by PPO"].cell is None
+    # Algorithm 2's last alpha = 0, where the row has it, on the same scale; the paper prints none
+    at_zero = j1["EvoControl (Full State), β_NN by PPO, α = 0"]
+    assert s.ref.score(at_zero.stats.mean) == 50.0 and at_zero.paper_r is None
+    assert "EvoControl (Full State), β_NN by PGPE (Table 3 cell), α = 0" not in j1  # that row has no alpha_zero
     # J.3.1: R per es_pop_size column, on that column's retrained baselines; Table 3's Random is every column's 0
     sections = build_ablation("j3-1", "paper", cells)
     assert [s.title for s in sections][:2] == ["Reacher 1D, es_pop_size = 16 (Table 10)",

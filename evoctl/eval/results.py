@@ -620,10 +620,11 @@ class AblationLine:
     key: CellKey
     cell: Cell | None
     paper_r: str | None  # the paper's printed R, or None where it prints none
+    zero: bool = False  # EvoControl's evaluation at Algorithm 2's last alpha = 0 (a row's `alpha_zero`)
 
     @property
     def stats(self) -> Stats | None:
-        return self.cell.stats(False) if self.cell else None
+        return self.cell.stats(self.zero) if self.cell else None
 
 
 @dataclass
@@ -642,6 +643,17 @@ def _paper_ablation(values: dict | None, row: str, env: str) -> str | None:
     if not values or row not in values or env not in paper.ABLATION_ENVS:
         return None
     return values[row][paper.ABLATION_ENVS.index(env)]
+
+
+def _with_alpha_zero(lines: list[AblationLine]) -> list[AblationLine]:
+    """After each measured EvoControl line that was also evaluated at alpha = 0, that evaluation (the paper prints
+    none: its R column stays empty)."""
+    out = []
+    for ln in lines:
+        out.append(ln)
+        if ln.key.row.startswith("evocontrol") and ln.cell is not None and ln.cell.stats(True) is not None:
+            out.append(AblationLine(ln.label + ", α = 0", ln.key, ln.cell, None, zero=True))
+    return out
 
 
 def _base_label(row: str) -> str:
@@ -704,6 +716,8 @@ def build_ablation(table: str, budget: str, cells: dict[tuple[str, CellKey], Cel
                                        own.get(CellKey("j10", env, r, col=col)), None)
                           for col, what in J10_RHOS.items()]
             sections.append(AblationSection(ENV_LABELS.get(env, env), env, lines, t3_ref))
+    for s in sections:
+        s.lines = _with_alpha_zero(s.lines)
     return sections
 
 
@@ -720,14 +734,16 @@ def _ablation_summary(sections: list[AblationSection]) -> str:
     """J.3's layout, as the paper's tables side by side: rows x es_pop_size columns of R, the paper's beneath."""
     head = ["Same PPO high-level alg. ρ with a low-level policy β of"] + [s.title for s in sections]
     out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(sections)]
-    for i, ln0 in enumerate(sections[0].lines):
+    # alpha = 0 lines are where a column measured them: the summary, one line per row in every column, leaves them out
+    columns = [[ln for ln in s.lines if not ln.zero] for s in sections]
+    for i, ln0 in enumerate(columns[0]):
         ours = []
-        for s in sections:
-            st = s.lines[i].stats
+        for s, column in zip(sections, columns):
+            st = column[i].stats
             ours.append(NOT_RUN if st is None else _r_text(st, s.ref)[0] if s.ref.normalized
                         else f"{fmt(st.mean, 4)} (return)")
         out.append(f"| {ln0.label} | " + " | ".join(ours) + " |")
-        out.append("| ↳ paper | " + " | ".join(_paper(s.lines[i].paper_r) for s in sections) + " |")
+        out.append("| ↳ paper | " + " | ".join(_paper(column[i].paper_r) for column in columns) + " |")
     return "\n".join(out) + "\n"
 
 
