@@ -243,6 +243,8 @@ def main(argv=None) -> int:
 
     ref = paper_side()
     j_rand_paper = ref["random"]["median_point"]
+    paper_best = _value(ref["returns"]["evocontrol-full_state"])[0]  # the best printed Reacher 1D return that R
+    # confirms (Residual State's +4.69 is an outlier: `paper_side`)
     analysis = {}
     for reading, (tip, goal_kind, metric) in readings.items():
         rand = measured[RANDOM][reading]["mean"]
@@ -262,14 +264,12 @@ def main(argv=None) -> int:
             "random_over_paper_random": rand / j_rand_paper,
             "best_controller": best_name, "best": best,
             "floor": floor,  # no controller scores above it: the tip never nearer the goal than |tip - rho|
-            "floor_below_paper_best": floor < float(paper.TABLE24_RETURN["evocontrol-full_state"][
-                paper.TABLE3_ENVS.index(ENV)].split("±")[0]),
+            "floor_below_paper_best": floor < paper_best,  # no reading may cap returns below what the paper got
             "random_over_best": rand / best,
             # R of PD Position (true goal) with 0 = random, 100 = the torque LF feedback: the same under every
             # reading that only rescales the cost, different where the reading changes the cost's shape
             "R_pd_position_vs_torque_lf": 100.0 * (pd - rand) / (tlf - rand),
         }
-    paper_best = _value(paper.TABLE24_RETURN["evocontrol-full_state"][paper.TABLE3_ENVS.index(ENV)])[0]
     result = {
         "benchmark": "reacher1d_scale",
         "device": f"cpu ({platform.machine()})", "jax": jax.__version__, "episodes": args.episodes,
