@@ -214,6 +214,8 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     keys = episode_keys(base.eval.seed, args.episodes)
+    # brax-style goal radii, one per episode, the same for every controller (their own key: the env's goal angle
+    # stays as evoctl draws it)
     disk_radius = BRAX_TARGET_RADIUS * np.asarray(jax.random.uniform(jax.random.PRNGKey(7), (args.episodes,)),
                                                   np.float64)
 
