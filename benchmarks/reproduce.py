@@ -4,7 +4,7 @@ and Table 5 (reacher1d, Kp sweep), and the ablations of its appendix J.
     python benchmarks/reproduce.py --budget paper|reduced [--table 3|4|5|all|ablations|j1|j3|j8|j10 ...]
                                    [--seeds 0 1 2] [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...]
                                    [--pop-sizes 16 32 ...] [--time-limit SECONDS] [--out benchmarks/results]
-                                   [--dry-run]
+                                   [--jobs N] [--dry-run]
 
 The ablations (`--table ablations`, or any of `j1 j3 j8 j10`), on Reacher 1D unless `--envs` names others for J.1
 and J.3.1 (`--envs ant halfcheetah`): first the Table 3 cells they are scored against (`t3-ENV-random`, R's 0; the
@@ -19,7 +19,10 @@ steps), J.8 (Tables 26-27, `j8a-reacher1d-ROW`, `j8b-...`: rho trained by PGPE, 
 Table 3's order (the most informative cells first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
 seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
-fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run.
+fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run. `--jobs N` trains N
+cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU cores that compile:
+a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's minutes are measured
+with `--jobs 1`, or benchmarks/paper_run.py).
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
@@ -32,8 +35,11 @@ directories into the tables.
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -219,42 +225,81 @@ def evaluate_rho(cell: str, seed: int, source_dir: Path, budget: str) -> dict:
     return row
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--budget", choices=sorted(BUDGETS), default="reduced")
-    ap.add_argument("--table", nargs="+", choices=["3", "4", "5", "all", "ablations", *ABLATIONS], default=["all"],
-                    help="tables to run: the paper's 3, 4, 5 (all: the three), or appendix J's ablations")
-    ap.add_argument("--envs", nargs="+", default=None, choices=TABLE3_ENVS,
-                    help="Table 3's envs (default all); J.1's and J.3.1's (default reacher1d)")
-    ap.add_argument("--dry-run", action="store_true", help="list the cells that would run, and stop")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--only", nargs="*", default=None)
-    ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
-    ap.add_argument("--pop-sizes", type=int, nargs="+", default=None,
-                    help=f"J.3's es_pop_size sweep (default the paper's {J3_POP_SIZES})")
-    ap.add_argument("--time-limit", type=float, default=None, help="stop starting new runs after this many seconds")
-    ap.add_argument("--out", default="benchmarks/results")
-    ap.add_argument("--runs-dir", default=None, help="where run directories go (default OUT/runs-<budget>)")
-    ap.add_argument("--report", action="store_true", help="write the report when done")
-    args = ap.parse_args(argv)
-    bad = [p for p in args.pop_sizes or [] if p <= 0 or p % 2]
-    if bad:
-        ap.error(f"--pop-sizes: each a positive even population (antithetic pairs), got {bad[0]}")
-
-    out = Path(args.out)
-    runs_dir = Path(args.runs_dir or out / f"runs-{args.budget}")
-    out.mkdir(parents=True, exist_ok=True)
-    log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
-    # Cells measured before, on any device, at this budget, with the run directory each seed trained in.
+def read_measured(out: Path, budget: str) -> dict[str, str | None]:
+    """Cells measured before, on any device, at this budget: row name -> the run directory it trained in."""
     measured = {}
-    for path in sorted(out.glob(f"reproduce-{args.budget}-*.jsonl")):
+    for path in sorted(out.glob(f"reproduce-{budget}-*.jsonl")):
         for line in path.read_text().splitlines():
             if line.strip():
                 rec = json.loads(line)
                 measured[rec["name"]] = rec.get("run_dir")
-    start = time.monotonic()
+    return measured
+
+
+def append_row(path: Path, row: dict) -> None:
+    """One jsonl line in one write, under an exclusive lock: cells running at once (--jobs) share the file."""
+    data = (json.dumps(row) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        while data:
+            data = data[os.write(fd, data):]
+    finally:
+        os.close(fd)
+
+
+def cell_command(args, cell: str) -> list[str]:
+    """This script, for one cell: the same tables, envs and rows (so the cell is found), its seeds, and how many
+    cells share the machine (recorded beside its wall time)."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--budget", args.budget, "--table", *args.table,
+           "--seeds", *map(str, args.seeds), "--out", args.out, "--cell", cell, "--cells-at-once", str(args.jobs)]
+    for flag, values in (("--envs", args.envs), ("--only", args.only), ("--kp", args.kp),
+                         ("--pop-sizes", args.pop_sizes)):
+        if values:
+            cmd += [flag, *map(str, values)]
+    if args.runs_dir:
+        cmd += ["--runs-dir", args.runs_dir]
+    return cmd
+
+
+def run_at_once(jobs, args, measured: dict, start: float) -> None:
+    """The cells that still miss a seed, `args.jobs` processes at a time (one cell each). A cell's PPO fills a GPU
+    far less than its ES does, and each cell compiles its own programs on the CPU cores: cells side by side finish a
+    table sooner. Each row records `cells_at_once` beside its wall time. No new cell starts after --time-limit."""
+    todo = [(c, ov) for c, ov in jobs if any(f"{c}-s{s}" not in measured for s in args.seeds)]
+    # The GPU memory each process takes as it needs it, not the 75 % JAX preallocates by default.
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE=os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false"))
+    running: dict[subprocess.Popen, str] = {}
+    failed = []
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            if args.time_limit is not None and time.monotonic() - start > args.time_limit:
+                for cell, _ in todo:
+                    print(f"time limit reached; not started: {cell}", flush=True)
+                todo = []
+                break
+            cell, _ = todo.pop(0)
+            print(f"start: {cell}", flush=True)
+            running[subprocess.Popen(cell_command(args, cell), env=env)] = cell
+        if not running:
+            break
+        finished = next((p for p in running if p.poll() is not None), None)
+        if finished is None:
+            time.sleep(0.5)
+            continue
+        cell = running.pop(finished)
+        if finished.returncode != 0:
+            failed.append(cell)
+            print(f"failed ({finished.returncode}): {cell}", flush=True)
+    if failed:
+        raise SystemExit(f"cells that failed: {' '.join(failed)}")
+
+
+def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start: float) -> list[Path]:
+    """Each cell in turn: its missing seeds trained together and evaluated (J.10's: evaluated again), a row per seed
+    appended to `log_path`. Returns the seeds' run directories."""
     done_dirs = []
-    for cell, overrides in jobs_for(args.table, args):
+    for cell, overrides in jobs:
         seeds = [seed for seed in args.seeds if f"{cell}-s{seed}" not in measured]
         for seed in sorted(set(args.seeds) - set(seeds)):
             print(f"skip (measured): {cell}-s{seed}", flush=True)
@@ -278,8 +323,7 @@ def main(argv=None) -> int:
                           flush=True)
                     continue
                 row = evaluate_rho(cell, seed, Path(source), args.budget)
-                with log_path.open("a") as f:
-                    f.write(json.dumps(row) + "\n")
+                append_row(log_path, row)
                 measured[row["name"]] = source
                 print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}", flush=True)
             continue
@@ -306,13 +350,64 @@ def main(argv=None) -> int:
             row["curve"] = {k: v.tolist() for k, v in read_curve(run_dir / f"s{seed}").items()}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"),
-                       loop=loop)
-            with log_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
+                       loop=loop, cells_at_once=args.cells_at_once)
+            append_row(log_path, row)
             measured[row["name"]] = row["run_dir"]
             done_dirs.append(run_dir / f"s{seed}")
             print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}  "
                   f"({len(seeds)} seeds trained together in {train_s:.1f} s)", flush=True)
+    return done_dirs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--budget", choices=sorted(BUDGETS), default="reduced")
+    ap.add_argument("--table", nargs="+", choices=["3", "4", "5", "all", "ablations", *ABLATIONS], default=["all"],
+                    help="tables to run: the paper's 3, 4, 5 (all: the three), or appendix J's ablations")
+    ap.add_argument("--envs", nargs="+", default=None, choices=TABLE3_ENVS,
+                    help="Table 3's envs (default all); J.1's and J.3.1's (default reacher1d)")
+    ap.add_argument("--dry-run", action="store_true", help="list the cells that would run, and stop")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
+    ap.add_argument("--pop-sizes", type=int, nargs="+", default=None,
+                    help=f"J.3's es_pop_size sweep (default the paper's {J3_POP_SIZES})")
+    ap.add_argument("--time-limit", type=float, default=None, help="stop starting new runs after this many seconds")
+    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--runs-dir", default=None, help="where run directories go (default OUT/runs-<budget>)")
+    ap.add_argument("--report", action="store_true", help="write the report when done")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="cells trained at once, one process each (J.10's evaluations follow them)")
+    ap.add_argument("--cell", default=None, help="run this one cell of the tables (as --jobs does)")
+    ap.add_argument("--cells-at-once", type=int, default=1, help=argparse.SUPPRESS)  # recorded in each row
+    args = ap.parse_args(argv)
+    bad = [p for p in args.pop_sizes or [] if p <= 0 or p % 2]
+    if bad:
+        ap.error(f"--pop-sizes: each a positive even population (antithetic pairs), got {bad[0]}")
+    if args.jobs < 1:
+        ap.error(f"--jobs: at least 1, got {args.jobs}")
+
+    out = Path(args.out)
+    runs_dir = Path(args.runs_dir or out / f"runs-{args.budget}")
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / f"reproduce-{args.budget}-{device_name()}.jsonl"
+    jobs = jobs_for(args.table, args)
+    if args.cell is not None:
+        jobs = [(c, ov) for c, ov in jobs if c == args.cell]
+        if not jobs:
+            ap.error(f"--cell: {args.cell} is not one of the cells of --table {' '.join(args.table)}")
+    start = time.monotonic()
+    if args.jobs > 1 and not args.dry_run:
+        trained = [(c, ov) for c, ov in jobs if not J10_CELL.match(c)]
+        run_at_once(trained, args, read_measured(out, args.budget), start)
+        # J.10 evaluates the Table 3 runs just trained: after them, here
+        jobs = [(c, ov) for c, ov in jobs if J10_CELL.match(c)]
+        measured = read_measured(out, args.budget)
+        done_dirs = [Path(d) for d in (measured.get(f"{c}-s{s}") for c, _ in trained for s in args.seeds)
+                     if d and Path(d).is_dir()]
+    else:
+        done_dirs = []
+    done_dirs += run_cells(jobs, args, runs_dir, log_path, read_measured(out, args.budget), start)
     if args.report and done_dirs:
         from evoctl.eval.report import write_report
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import re
 import runpy
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -132,3 +134,26 @@ def test_ablation_rows_that_disagree_with_their_name_are_refused():
                          rho="random")])
     with pytest.raises(ResultsError, match="J.1 trains"):
         build_cells([row("j1-reacher1d-pd_position", "pd_position", [1.0])])
+
+
+def test_cells_at_once_each_get_a_command_and_share_the_jsonl_whole(reproduce, capsys, tmp_path):
+    """`--jobs N` runs each cell as `reproduce.py --cell NAME` (found among the same tables, envs and rows) and
+    records N beside its wall time; rows written by processes at once arrive as whole lines."""
+    ns = runpy.run_path(str(ROOT / "benchmarks" / "reproduce.py"), run_name="reproduce")
+    args = ns["argparse"].Namespace(budget="paper", table=["3"], seeds=[0, 1], out=str(tmp_path), jobs=3,
+                                    envs=["ant"], only=["random"], kp=None, pop_sizes=None, runs_dir=None)
+    cmd = ns["cell_command"](args, "t3-ant-random")
+    assert cmd[cmd.index("--cell") + 1] == "t3-ant-random" and cmd[cmd.index("--cells-at-once") + 1] == "3"
+    assert cmd[cmd.index("--envs"):cmd.index("--envs") + 4] == ["--envs", "ant", "--only", "random"]
+    assert dry_run(reproduce, capsys, tmp_path, *cmd[cmd.index("--budget"):cmd.index("--seeds")],
+                   "--cell", "t3-ant-random", "--envs", "ant") == {"t3-ant-random": "env=ant method=random",
+                                                                   "_skipped": ""}
+    path = tmp_path / "rows.jsonl"
+    writer = (f"import runpy, sys; append = runpy.run_path({str(ROOT / 'benchmarks' / 'reproduce.py')!r}, "
+              f"run_name='reproduce')['append_row']\n"
+              f"for i in range(20): append(__import__('pathlib').Path({str(path)!r}), "
+              f"{{'name': sys.argv[1], 'i': i, 'returns': [0.5] * 40000}})")
+    procs = [subprocess.Popen([sys.executable, "-c", writer, f"w{k}"]) for k in range(3)]
+    assert [p.wait() for p in procs] == [0, 0, 0]
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    assert sorted((r["name"], r["i"]) for r in rows) == [(f"w{k}", i) for k in range(3) for i in range(20)]

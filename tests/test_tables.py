@@ -44,7 +44,8 @@ FIXTURE = [
     row("t3-hopper-random", "random", 0, [-4, -4, -2, -2]),
     row("t3-hopper-random", "random", 1, [-3, -3, -3, -3]),  # pooled mean -3
     row("t3-hopper-pd_position", "pd_position", 0, [-1, -1, -1, -1]),
-    row("t3-hopper-pd_position", "pd_position", 1, [-2, -2, 0, 0], device="NVIDIA_H200"),  # pooled mean -1
+    row("t3-hopper-pd_position", "pd_position", 1, [-2, -2, 0, 0], device="NVIDIA_H200",
+        cells_at_once=4),  # pooled mean -1; trained beside 3 other cells (reproduce.py --jobs 4)
     row("t3-hopper-evocontrol-full_state", "evocontrol", 0, [0, 0, 1, 1], variant="full_state", alpha=0.125,
         alpha_zero={"mean_return": -1.0, "returns": [-1, -1, -1, -1], "alpha": 0.0}),
     row("t3-hopper-evocontrol-full_state", "evocontrol", 1, [1, 1, 1, 1], variant="full_state", alpha=0.125,
@@ -72,6 +73,7 @@ def test_pooled_means_and_the_normalised_score(jsonl):
     pd = lines["Fixed Cont. - PD Position"].stats
     assert (pd.mean, pd.seeds, pd.runs, pd.episodes) == (-1.0, 2, 2, 8)
     assert set(pd.wall) == {"cpu", "NVIDIA_H200"}  # pooled whatever the device, each device's time kept
+    assert pd.wall["NVIDIA_H200"] == (11.0, 1, 4) and pd.wall["cpu"] == (10.0, 1, 1)
     # R = 100 (J - J_random) / (J_best - J_random), span 2: PD 100, EvoControl 100 * 3.75 / 2, Random 0
     evo = lines["EvoControl (Full State)"].stats
     zero = lines["EvoControl (Full State), α = 0"].stats
@@ -97,7 +99,7 @@ def test_not_run_cells_and_the_paper_values(jsonl):
     assert evo[hopper].startswith("188 ± ")
     # the Hopper detail: seeds, episodes, devices; the across-seed CI; Table 24's and 25's values beside ours
     detail = next(ln for ln in table if ln.startswith("| Fixed Cont. - PD Position |") and "(CPU)" in ln)
-    assert "| 2 | 8 |" in detail and "11 s (H200); 10 s (CPU)" in detail and "1.05e+03 ± 12.7" in detail
+    assert "| 2 | 8 |" in detail and "11 s (H200, 4 runs at once); 10 s (CPU)" in detail and "1.05e+03 ± 12.7" in detail
     assert "devices: NVIDIA H200, CPU" in md
     assert "Not run at all: Ant, HalfCheetah," in md
 

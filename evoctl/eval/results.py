@@ -80,6 +80,7 @@ class Run:
     device: str
     train_wall_s: float | None
     seeds_together: int
+    cells_at_once: int  # training runs sharing the machine while this one trained (reproduce.py --jobs)
     alpha: float | None
     returns: np.ndarray | None
     zero: np.ndarray | None
@@ -159,6 +160,7 @@ def _run(rec: dict, name: str, seed: int, method: str) -> Run:
     return Run(name=name, seed=seed, device=str(rec.get("device", "unknown")),
               train_wall_s=float(rec["train_wall_s"]) if rec.get("train_wall_s") is not None else None,
               seeds_together=int(rec.get("seeds_together") or 1),
+              cells_at_once=int(rec.get("cells_at_once") or 1),
               alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
               returns=None if zero_main else main, zero=zero)
 
@@ -209,7 +211,7 @@ class Stats:
     mean: float
     ci95: float
     seed_ci: tuple[float, float] | None  # None with a single run
-    wall: dict[str, tuple[float, int]]  # device -> (mean train_wall_s, seeds trained together)
+    wall: dict[str, tuple[float, int, int]]  # device -> (mean train_wall_s, seeds trained together, runs at once)
 
 
 def cell_stats(evaluation: list[tuple[Run, np.ndarray]]) -> Stats | None:
@@ -217,12 +219,12 @@ def cell_stats(evaluation: list[tuple[Run, np.ndarray]]) -> Stats | None:
         return None
     runs = [r for r, _ in evaluation]
     pooled = np.concatenate([x for _, x in evaluation])
-    wall: dict[str, tuple[float, int]] = {}
+    wall: dict[str, tuple[float, int, int]] = {}
     for dev in sorted({r.device for r in runs}):
         on = [r for r in runs if r.device == dev]
         times = [r.train_wall_s for r in on if r.train_wall_s is not None]
         if times:
-            wall[dev] = (float(np.mean(times)), max(r.seeds_together for r in on))
+            wall[dev] = (float(np.mean(times)), max(r.seeds_together for r in on), max(r.cells_at_once for r in on))
     return Stats(seeds=len({r.seed for r in runs}), runs=len(runs), episodes=int(pooled.size),
                  mean=float(np.mean(pooled)), ci95=ci95(pooled),
                  seed_ci=seed_bootstrap_ci([x for _, x in evaluation]) if len(runs) > 1 else None,
@@ -412,8 +414,9 @@ def _interval(lo: float, hi: float, digits: int) -> str:
 
 def _wall(s: Stats) -> str:
     parts = []
-    for dev, (secs, together) in s.wall.items():
+    for dev, (secs, together, at_once) in s.wall.items():
         extra = f", {together} seeds per run" if together > 1 else ""
+        extra += f", {at_once} runs at once" if at_once > 1 else ""
         parts.append(f"{secs:.0f} s ({_short_device(dev)}{extra})")
     return "; ".join(parts) or "—"
 
