@@ -1,7 +1,7 @@
 """Train and evaluate the methods of the paper's Table 3 (the Brax suite and reacher1d), Table 4 (safety_reacher)
 and Table 5 (reacher1d, Kp sweep), and the ablations of its appendix J.
 
-    python benchmarks/reproduce.py --budget paper|reduced [--table 3|4|5|all|ablations|j1|j3|j8|j10 ...]
+    python benchmarks/reproduce.py --budget paper|reduced|tiny [--table 3|4|5|all|ablations|j1|j3|j8|j10 ...]
                                    [--seeds 0 1 2] [--only NAME ...] [--envs ENV ...] [--kp 0.001 1 ...]
                                    [--pop-sizes 16 32 ...] [--time-limit SECONDS] [--out benchmarks/results]
                                    [--jobs N] [--dry-run]
@@ -19,7 +19,8 @@ steps), J.8 (Tables 26-27, `j8a-reacher1d-ROW`, `j8b-...`: rho trained by PGPE, 
 Table 3's order (the most informative cells first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
 seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
-fresh machine too) goes on where the last one stopped; `--dry-run` lists what would run. `--jobs N` trains N
+fresh machine too) goes on where the last one stopped, and a cell whose run directory is there unfinished (cut off
+by a time limit or a lost machine) continues from its newest checkpoint; `--dry-run` lists what would run. `--jobs N` trains N
 cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU cores that compile:
 a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's minutes are measured
 with `--jobs 1`, or benchmarks/paper_run.py).
@@ -45,6 +46,7 @@ import time
 from pathlib import Path
 
 import jax
+import yaml
 
 from evoctl.config import load_config
 from evoctl.eval.evaluate import evaluate_returns, summary
@@ -56,11 +58,24 @@ from evoctl.training import RunGroup
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper_run import loop_summary  # noqa: E402
 
+def _sizes_of(config: Path) -> list[str]:
+    """A config file's settings as overrides, but its env, method, variant and seed (the cell's own)."""
+    def flat(d: dict, prefix: str = ""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            elif f"{prefix}{k}" not in ("env", "method", "variant", "seed"):
+                yield f"{prefix}{k}={json.dumps(v)}"
+    return list(flat(yaml.safe_load(config.read_text())))
+
+
 BUDGETS = {
     "paper": [],  # the config defaults are the paper's values
     # Finishes on 2 CPU cores: the same code, 200k rho steps, 4 sections, population 64 x 4 rollouts.
     "reduced": ["ppo.total_steps=204800", "ppo.num_envs=64", "ppo.num_steps=16", "ppo.num_minibatches=4",
                 "es.sections=4", "es.pop_size=64", "es.rollouts=4", "es.chunk=32"],
+    # Seconds a cell: this script's own tests (configs/tiny.yaml's sizes).
+    "tiny": _sizes_of(Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"),
 }
 
 # (name, overrides) in priority order.
@@ -328,15 +343,21 @@ def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start:
                 print(f"{cell}-s{seed}: mean return {row['mean_return']:.3f} +- {row['ci95']:.3f}", flush=True)
             continue
         run_dir = runs_dir / f"{cell}-s{'-'.join(map(str, seeds))}"
-        if run_dir.exists():
-            print(f"skip (exists): {run_dir}", flush=True)
-            done_dirs += [run_dir / f"s{seed}" for seed in seeds]
-            continue
         cfg = load_config(None, BUDGETS[args.budget] + overrides + [f"seeds={seeds}"])
         t = time.monotonic()
-        run = RunGroup.create(run_dir, cfg)
-        state = run.train()
-        train_s = time.monotonic() - t
+        resumed = None
+        if run_dir.exists():  # a cell cut off (a time limit, a lost machine): on from its newest checkpoint
+            run, state, warnings = RunGroup.open(run_dir, cfg)
+            for w in warnings:
+                print(f"{cell}: {w}", flush=True)
+            resumed = run.wall_before if state is not None else None
+            print(f"continue: {run_dir}" + (f" (from {resumed:.0f} s of training)" if state is not None else ""),
+                  flush=True)
+        else:
+            run, state = RunGroup.create(run_dir, cfg), None
+        state = run.train(state)
+        # A continued cell: its earlier attempts' loop time (to their last checkpoint) plus this attempt's.
+        train_s = time.monotonic() - t + (resumed or 0.0)
         loop = loop_summary(run_dir)  # the seeds' units run together: one split for the cell
         for i, seed in enumerate(seeds):
             ec = EvoControl.from_config(cfg.seed_config(seed), bilevel=run.ec.bilevel)
@@ -350,7 +371,7 @@ def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start:
             row["curve"] = {k: v.tolist() for k, v in read_curve(run_dir / f"s{seed}").items()}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"),
-                       loop=loop, cells_at_once=args.cells_at_once)
+                       loop=loop, cells_at_once=args.cells_at_once, resumed_after_s=resumed)
             append_row(log_path, row)
             measured[row["name"]] = row["run_dir"]
             done_dirs.append(run_dir / f"s{seed}")

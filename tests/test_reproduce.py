@@ -1,0 +1,58 @@
+"""benchmarks/reproduce.py end to end at its tiny budget: a cell's seeds train together and each gets a row with its
+evaluations, loop split and wall time; a cell cut off mid-run (a time limit, a lost machine) continues from its
+run directory's checkpoint to the same returns as the uninterrupted cell."""
+
+from __future__ import annotations
+
+import json
+import runpy
+import signal
+from pathlib import Path
+
+import pytest
+
+from evoctl.config import load_config
+from evoctl.training import RunGroup
+from evoctl.training.stop import Interrupted
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = "t3-reacher1d-evocontrol-full_state"
+ARGS = ["--budget", "tiny", "--table", "3", "--envs", "reacher1d", "--only", "evocontrol-full_state",
+        "--seeds", "0", "1", "2"]
+
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def reproduce():
+    return runpy.run_path(str(ROOT / "benchmarks" / "reproduce.py"), run_name="reproduce")
+
+
+def rows(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "reproduce-tiny-cpu.jsonl").read_text().splitlines()]
+
+
+def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsys):
+    """The cell's group stopped after 5 units (SIGTERM's path: the last unit checkpointed), then the script: it goes
+    on from unit 5 (a group resumed is the uninterrupted group bitwise: tests/test_seeds.py) and writes each seed's
+    row. A third call finds every seed measured and trains nothing."""
+    cfg = load_config(None, reproduce["BUDGETS"]["tiny"] + ["env=reacher1d", "method=evocontrol",
+                                                            "variant=full_state", "seeds=[0, 1, 2]"])
+    asked = iter(range(1000))
+    with pytest.raises(Interrupted):
+        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s0-1-2", cfg).train(
+            should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
+    capsys.readouterr()
+    assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "continue: " in out and "from " in out
+    cut = rows(tmp_path)
+    assert [r["name"] for r in cut] == [f"{CELL}-s{s}" for s in (0, 1, 2)]
+    assert len({json.dumps(r["returns"]) for r in cut}) == 3  # three seeds, three different evaluations
+    for r in cut:
+        assert len(r["returns"]) == len(r["alpha_zero"]["returns"]) == 8  # eval.episodes, and again at alpha = 0
+        assert r["resumed_after_s"] > 0 and r["seeds_together"] == 3 and r["cells_at_once"] == 1
+        # every unit of the run, the first attempt's 5 among them: K = 4 sections, 4 x 2 updates, 3 x 2 generations
+        assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
+    assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.count("skip (measured)") == 3 and len(rows(tmp_path)) == 3
