@@ -10,10 +10,14 @@
 #                                             # loaded by the second: the same bits? (about 130 s)
 #   bash benchmarks/gpu_benchmarks.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
 #                                             # workers; the paper run on every GPU against one GPU, bit for bit
+#   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
+#                                             # --table 3) on the committed jsonl, until the budget ends; the cells
+#                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
+#                                             # later part R, continues them)
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B, T or M}
+part=${1:?A, A1, A2, A3, B, T, M or R}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -82,6 +86,16 @@ M)
   done
   python3 benchmarks/same_params.py "$runs/ray-1" "$runs/ray-$gpus" 2>&1 | tee "$out/same_params-multi-gpu.out"
   ;;
-*) echo "part: A, A1, A2, A3, B, T or M, got $part" >&2; exit 2 ;;
+R)
+  cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
+  tables=$runs/tables
+  mkdir -p "$tables"
+  [ -n "${RUNS_IN:-}" ] && tar -xzf "$RUNS_IN" -C "$tables"
+  # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
+  timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
+    ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
+  python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
+  ;;
+*) echo "part: A, A1, A2, A3, B, T, M or R, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"

@@ -33,7 +33,7 @@ from throughput import device_name, write_result  # noqa: E402
 from evoctl.io.metrics import read_metrics_table  # noqa: E402
 
 
-def unit_times(run_dir: Path) -> dict:
+def unit_times(run_dir: Path) -> dict | None:
     """Per-unit wall times from the metrics: a unit's time is the gap between its row and the previous row. A group
     of seeds (`--set seeds=[...]`) logs each unit once per seed, at the same time: the first seed's are read."""
     seeds = sorted(run_dir.glob("s*/metrics.parquet"))
@@ -42,6 +42,8 @@ def unit_times(run_dir: Path) -> dict:
     for r in rows:
         by_unit.setdefault((r["kind"], r["step"]), {"kind": r["kind"], "unix": r["wall_time"]})[r["name"]] = r["value"]
     units = sorted(by_unit.values(), key=lambda u: u["unix"])
+    if not units:
+        return None  # nothing trained (the random method) and no learning curve logged
     loop_start = units[0]["unix"] - units[0]["wall_time"]
     prev, out = loop_start, []
     for u in units:
@@ -87,11 +89,13 @@ def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path, lo
     return {"total_s": exited - launched, **loop_summary(run_dir, launched, exited)}
 
 
-def loop_summary(run_dir: Path, launched: float | None = None, exited: float | None = None) -> dict:
+def loop_summary(run_dir: Path, launched: float | None = None, exited: float | None = None) -> dict | None:
     """Where a run's training loop spent its time, from its metrics (`unit_times`): the first PPO update and ES
     generation (each holding its compile), the steady medians, the totals; with the process's start and exit (unix
-    seconds), the time before and after the loop too."""
+    seconds), the time before and after the loop too. None where the run logged no unit."""
     t = unit_times(run_dir)
+    if t is None:
+        return None
     kinds = lambda k: [s for kind, s in t["units"] if kind == k]
     ppo, es, sections = kinds("ppo"), kinds("es"), kinds("section")
     around = {} if launched is None else {"before_loop_s": t["loop_start_unix"] - launched,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import runpy
 import signal
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -56,3 +57,29 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
         assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().out.count("skip (measured)") == 3 and len(rows(tmp_path)) == 3
+
+
+def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path):
+    pack = runpy.run_path(str(ROOT / "benchmarks" / "pack_runs.py"), run_name="pack_runs")["main"]
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    for cell, counters in (("t3-ant-pd_position", {0: [4, 8], 1: [4, 8]}),  # finished: both rows below
+                           ("t3-ant-evocontrol-full_state", {0: [12, 16, 20], 1: [12, 16]})):  # cut off
+        for seed, units in counters.items():
+            ck = runs / f"{cell}-s0-1" / f"s{seed}" / "checkpoints"
+            ck.mkdir(parents=True)
+            for u in units:
+                (ck / f"ckpt-{u:08d}.parquet").write_bytes(b"PAR1")
+            (ck.parent / "metrics.parquet").write_bytes(b"PAR1")
+        (runs / f"{cell}-s0-1" / "config.yaml").write_text("seeds: [0, 1]\n")
+    results.mkdir()
+    (results / "reproduce-paper-X.jsonl").write_text(
+        "".join(json.dumps({"name": n}) + "\n" for n in ("t3-ant-pd_position-s0", "t3-ant-pd_position-s1",
+                                                          "t3-ant-evocontrol-full_state-s0")))
+    assert pack([str(runs), str(results), str(tmp_path / "out.tar.gz")]) == 0
+    with tarfile.open(tmp_path / "out.tar.gz") as tar:
+        names = sorted(tar.getnames())
+    cell = "t3-ant-evocontrol-full_state-s0-1"
+    # unit 16 is the newest both seeds have (seed 0's unit 20 alone cannot be resumed as a group)
+    assert names == [f"{cell}/config.yaml", f"{cell}/s0/checkpoints/ckpt-00000016.parquet", f"{cell}/s0/metrics.parquet",
+                     f"{cell}/s1/checkpoints/ckpt-00000016.parquet", f"{cell}/s1/metrics.parquet"]
+    assert pack([str(tmp_path / "nowhere"), str(results), str(tmp_path / "x.tar.gz")]) == 2

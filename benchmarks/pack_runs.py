@@ -1,0 +1,78 @@
+"""The run directories of the cells reproduce.py has not finished, packed to go on elsewhere (another machine, a
+later time slot): one .tar.gz with each such cell's configs, metrics and, of each seed, the checkpoint of the newest
+unit every seed has (what `RunGroup.open` resumes from; the older ones stay behind).
+
+    python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT.tar.gz
+
+A cell (RUNS_DIR/<cell>-s<seeds>/) is finished when each of its seeds has a row in one of RESULTS_DIR's
+reproduce-*.jsonl files. Unpack with `tar -xzf OUT.tar.gz -C RUNS_DIR` and run reproduce.py with that --runs-dir:
+those cells continue where they stopped. Prints what it packed; writes no archive when every cell is finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tarfile
+from pathlib import Path
+
+CELL_DIR = re.compile(r"^(?P<cell>.+)-s(?P<seeds>\d+(?:-\d+)*)$")
+CHECKPOINT = re.compile(r"^ckpt-(\d+)\.parquet$")
+
+
+def measured_rows(results: Path) -> set[str]:
+    names = set()
+    for path in results.glob("reproduce-*.jsonl"):
+        names |= {json.loads(line)["name"] for line in path.read_text().splitlines() if line.strip()}
+    return names
+
+
+def unfinished(runs: Path, rows: set[str]) -> list[tuple[Path, list[int]]]:
+    out = []
+    for d in sorted(p for p in runs.iterdir() if p.is_dir()):
+        m = CELL_DIR.match(d.name)
+        if m is None:
+            continue
+        seeds = [int(s) for s in m["seeds"].split("-")]
+        if any(f"{m['cell']}-s{s}" not in rows for s in seeds):
+            out.append((d, seeds))
+    return out
+
+
+def files_to_keep(cell_dir: Path, seeds: list[int]) -> list[Path]:
+    """Everything but the checkpoints, and of those the newest unit common to every seed's directory."""
+    counters = []
+    for s in seeds:
+        ck = cell_dir / f"s{s}" / "checkpoints"
+        counters.append({int(m[1]): p for p in ck.glob("ckpt-*.parquet") if (m := CHECKPOINT.match(p.name))})
+    common = set.intersection(*(set(c) for c in counters)) if counters else set()
+    keep = {c[max(common)] for c in counters} if common else set()
+    return [p for p in sorted(cell_dir.rglob("*")) if p.is_file() and (p.parent.name != "checkpoints" or p in keep)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", type=Path)
+    ap.add_argument("results", type=Path)
+    ap.add_argument("archive", type=Path)
+    args = ap.parse_args(argv)
+    if not args.runs.is_dir():
+        print(f"pack_runs.py: {args.runs}: no such runs directory", file=sys.stderr)
+        return 2
+    cells = unfinished(args.runs, measured_rows(args.results))
+    if not cells:
+        print("every cell is finished: nothing to pack")
+        return 0
+    with tarfile.open(args.archive, "w:gz") as tar:
+        for cell_dir, seeds in cells:
+            for f in files_to_keep(cell_dir, seeds):
+                tar.add(f, arcname=str(f.relative_to(args.runs)))
+            print(f"packed: {cell_dir.name}")
+    print(f"wrote {args.archive} ({args.archive.stat().st_size / 2**20:.1f} MiB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
