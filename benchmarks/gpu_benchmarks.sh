@@ -10,6 +10,9 @@
 #                                             # loaded by the second: the same bits? (about 130 s)
 #   bash benchmarks/gpu_benchmarks.sh M OUT   # several GPUs of one host (issue 9): generation time with 1, 2, 4 GPU
 #                                             # workers; the paper run on every GPU against one GPU, bit for bit
+#   bash benchmarks/gpu_benchmarks.sh S OUT   # suite_speed.py on every Brax env (SUITE_ENVS to choose), its programs
+#                                             # first compiled five envs at a time into a shared cache, then timed
+#                                             # one env at a time from that cache (about 1 + 0.5 min an env pair)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
@@ -17,7 +20,7 @@
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B, T, M or R}
+part=${1:?A, A1, A2, A3, B, T, M, S or R}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -86,6 +89,25 @@ M)
   done
   python3 benchmarks/same_params.py "$runs/ray-1" "$runs/ray-$gpus" 2>&1 | tee "$out/same_params-multi-gpu.out"
   ;;
+S)
+  envs=${SUITE_ENVS:-ant halfcheetah hopper walker2d humanoid reacher pusher inverted_pendulum inverted_double_pendulum humanoidstandup}
+  export JAX_COMPILATION_CACHE_DIR=$runs/suite-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  # Compiling is CPU work, one env's programs after another: five processes fill the host's cores. Their timings
+  # (the GPU shared five ways) are thrown away; the timed pass below finds every program in the cache.
+  set -- $envs
+  pairs=()
+  while [ $# -gt 0 ]; do pairs+=("$1 ${2:-}"); shift; [ $# -gt 0 ] && shift; done
+  for i in "${!pairs[@]}"; do
+    [ "$i" -ge 5 ] && wait -n  # five at a time
+    # shellcheck disable=SC2086  # a pair of env names
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py \
+      --envs ${pairs[$i]} --out "$runs/suite-warm" --name warm > "$runs/suite-warm-$i.log" 2>&1 &
+  done
+  wait
+  echo "compiled after $(( $(date +%s) - t0 )) s"
+  # shellcheck disable=SC2086
+  timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --out "$out" 2>&1 | tee "$out/suite_speed.out"
+  ;;
 R)
   cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
   tables=$runs/tables
@@ -96,6 +118,6 @@ R)
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
   ;;
-*) echo "part: A, A1, A2, A3, B, T, M or R, got $part" >&2; exit 2 ;;
+*) echo "part: A, A1, A2, A3, B, T, M, S or R, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"
