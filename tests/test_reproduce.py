@@ -18,8 +18,10 @@ from evoctl.training.stop import Interrupted
 
 ROOT = Path(__file__).resolve().parents[1]
 CELL = "t3-reacher1d-evocontrol-full_state"
+# The seeds of tests/test_seeds.py's Ray group: the same config, so the same compiled programs (the test cache).
+SEEDS = [3, 4]
 ARGS = ["--budget", "tiny", "--table", "3", "--envs", "reacher1d", "--only", "evocontrol-full_state",
-        "--seeds", "0", "1", "2"]
+        "--seeds", *map(str, SEEDS)]
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -38,25 +40,25 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
     on from unit 5 (a group resumed is the uninterrupted group bitwise: tests/test_seeds.py) and writes each seed's
     row. A third call finds every seed measured and trains nothing."""
     cfg = load_config(None, reproduce["BUDGETS"]["tiny"] + ["env=reacher1d", "method=evocontrol",
-                                                            "variant=full_state", "seeds=[0, 1, 2]"])
+                                                            "variant=full_state", f"seeds={SEEDS}"])
     asked = iter(range(1000))
     with pytest.raises(Interrupted):
-        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s0-1-2", cfg).train(
+        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s3-4", cfg).train(
             should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
     capsys.readouterr()
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "continue: " in out and "from " in out
     cut = rows(tmp_path)
-    assert [r["name"] for r in cut] == [f"{CELL}-s{s}" for s in (0, 1, 2)]
-    assert len({json.dumps(r["returns"]) for r in cut}) == 3  # three seeds, three different evaluations
+    assert [r["name"] for r in cut] == [f"{CELL}-s{s}" for s in SEEDS]
+    assert len({json.dumps(r["returns"]) for r in cut}) == 2  # two seeds, two different evaluations
     for r in cut:
         assert len(r["returns"]) == len(r["alpha_zero"]["returns"]) == 8  # eval.episodes, and again at alpha = 0
-        assert r["resumed_after_s"] > 0 and r["seeds_together"] == 3 and r["cells_at_once"] == 1
+        assert r["resumed_after_s"] > 0 and r["seeds_together"] == 2 and r["cells_at_once"] == 1
         # every unit of the run, the first attempt's 5 among them: K = 4 sections, 4 x 2 updates, 3 x 2 generations
         assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
-    assert capsys.readouterr().out.count("skip (measured)") == 3 and len(rows(tmp_path)) == 3
+    assert capsys.readouterr().out.count("skip (measured)") == 2 and len(rows(tmp_path)) == 2
 
 
 def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path):
