@@ -125,6 +125,9 @@ class ControlConfig(_Strict):
 
 class EnvOptions(_Strict):
     fixed_goal: bool = Field(False, description="reacher1d: goal pi/2 from q=0 (appendix I.1 exploration setup)")
+    tip_radius: float | None = Field(
+        None, gt=0, description="reacher1d: the reward's tip radius in m; default the MJCF's fingertip (0.11). 0.2, "
+        "link0's end, gives the paper's Table 24 returns (benchmarks/results/README.md); R is the same either way")
     obstacle_prob: float = Field(0.25, ge=0, le=1, description="safety_reacher: probability the obstacle is in the path")
 
 

@@ -145,6 +145,27 @@ def test_reacher_reward_is_tip_distance(reacher):
     assert float(state.reward) == pytest.approx(expected, abs=1e-6)
 
 
+def test_tip_radius_scores_the_tip_at_that_radius(reacher):
+    """env_options.tip_radius (0.2 m: the paper's Table 24 scale) scores the distance of the tip and the goal on a
+    circle of that radius; the observation keeps the fingertip's 0.11 m."""
+    from types import SimpleNamespace
+
+    from evoctl.config import EnvOptions
+    from evoctl.envs import build_env
+
+    far = build_env("reacher1d", options=EnvOptions(tip_radius=0.2))
+    q, goal = 0.7, -2.1
+    on_circle = lambda r, a: r * np.array([np.cos(a), np.sin(a)], np.float32)
+    xpos = np.zeros((reacher.mj_model.nbody, 3), np.float32)
+    xpos[reacher._tip_body, :2] = on_circle(0.11, q)
+    ps = SimpleNamespace(xpos=jnp.asarray(xpos), qpos=jnp.asarray([q, *on_circle(0.11, goal)]), qvel=jnp.zeros(3))
+    info = {"goal_xy": jnp.asarray(on_circle(0.11, goal))}
+    (r_near, obs_near), (r_far, obs_far) = reacher._reward_and_obs(ps, info), far._reward_and_obs(ps, info)
+    assert float(r_near) == pytest.approx(-np.sum((on_circle(0.11, q) - on_circle(0.11, goal)) ** 2), rel=1e-5)
+    assert float(r_far) == pytest.approx(-np.sum((on_circle(0.2, q) - on_circle(0.2, goal)) ** 2), rel=1e-5)
+    np.testing.assert_array_equal(obs_near, obs_far)
+
+
 def test_fixed_goal_option():
     from evoctl.envs import Reacher1D
 

@@ -31,8 +31,10 @@ CKPT = FIXTURE / EXPECTED["checkpoint"]
 # keeps what the fixture's run did (else add a migration to config.MIGRATIONS that writes the old value).
 # Keys added since, each with a default that keeps what the fixture's run did: high_level ppo, budget rho_steps
 # (budget_pop_size unused), rho_es read only with high_level: pgpe, low_level pgpe (its low_ppo settings read only
-# with low_level: ppo, appendix J.1); eval.every and eval.curve_episodes are result-free (the learning curve).
-ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes"} | {
+# with low_level: ppo, appendix J.1); eval.every and eval.curve_episodes are result-free (the learning curve);
+# env_options.tip_radius None scores the fingertip, as before.
+ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes",
+                                  "env_options.tip_radius"} | {
     f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",
                             "chunk")} | {"low_level"} | {f"low_ppo.{k}" for k in config.LowLevelPPOConfig.model_fields}
 

@@ -17,7 +17,8 @@ def build_env(name: str, episode_steps: int = 1000, timestep: float = 0.002, opt
     """The env `name` with `episode_steps` low-level steps of `timestep` seconds; `options`: the config's
     `env_options` (only the reachers read them)."""
     if name == Reacher1D.name:
-        return Reacher1D(episode_steps, timestep, fixed_goal=bool(options and options.fixed_goal))
+        return Reacher1D(episode_steps, timestep, fixed_goal=bool(options and options.fixed_goal),
+                         tip_radius=options.tip_radius if options is not None else None)
     if name == SafetyReacher.name:
         prob = options.obstacle_prob if options is not None else 0.25
         return SafetyReacher(episode_steps, timestep, obstacle_prob=prob)

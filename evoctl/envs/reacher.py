@@ -28,17 +28,21 @@ class Reacher1D(ControlEnv):
     Observation: [q, qdot, goal_x, goal_y] (the arm's angle and velocity and the target's 2-D position).
     Reward: -||xy_tip(q) - xy_tip(q_goal)||^2 (appendix J.9), no action penalty.
     Reset: q ~ U(joint range), qdot ~ U(-0.005, 0.005) (brax Reacher's velocity noise), goal ~ U(-pi, pi).
-    `fixed_goal` gives appendix I.1's exploration setup: goal pi/2, start q = 0 at rest.
+    `fixed_goal` gives appendix I.1's exploration setup: goal pi/2, start q = 0 at rest. `tip_radius` (m) scores
+    the tip at that distance from the axis instead of the fingertip body's 0.11 m (the observation is unchanged):
+    the squared distance of two points on a circle scales with its radius squared.
     """
 
     name = "reacher1d"
     asset = "reacher1d.xml"
     observation_dim = 4
 
-    def __init__(self, episode_steps: int = 1000, timestep: float = 0.002, fixed_goal: bool = False):
+    def __init__(self, episode_steps: int = 1000, timestep: float = 0.002, fixed_goal: bool = False,
+                 tip_radius: float | None = None):
         super().__init__(episode_steps, timestep)
         self.fixed_goal = fixed_goal
         self._offset = _tip_offset(self.mj_model)
+        self._reward_scale = None if tip_radius is None else float((tip_radius / np.linalg.norm(self._offset)) ** 2)
         self._tip_body = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "fingertip")
 
     def goal_angle(self, obs) -> float:
@@ -65,6 +69,8 @@ class Reacher1D(ControlEnv):
     def _reward_and_obs(self, ps, info):
         tip = ps.xpos[self._tip_body, :2]
         reward = -jnp.sum((tip - info["goal_xy"]) ** 2)
+        if self._reward_scale is not None:
+            reward = reward * self._reward_scale
         obs = jnp.concatenate([ps.qpos[:1], ps.qvel[:1], info["goal_xy"]])
         return reward, obs
 
