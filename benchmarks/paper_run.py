@@ -86,7 +86,10 @@ def one_run(config: str, overrides: list[str], cache_dir: str, run_dir: Path, lo
         log.write_text(f"$ {' '.join(cmd[:1] + cmd[3:])}\n{proc.stdout}\n--- stderr ---\n{proc.stderr}")
     if proc.returncode != 0:
         raise SystemExit(f"evoctl train failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
-    return {"total_s": exited - launched, **loop_summary(run_dir, launched, exited)}
+    loop = loop_summary(run_dir, launched, exited)
+    if loop is None:
+        raise SystemExit(f"{run_dir}: the run logged no unit (method random?): nothing to time")
+    return {"total_s": exited - launched, **loop}
 
 
 def loop_summary(run_dir: Path, launched: float | None = None, exited: float | None = None) -> dict | None:

@@ -48,7 +48,7 @@ from pathlib import Path
 import jax
 import yaml
 
-from evoctl.config import load_config
+from evoctl.config import flatten, load_config
 from evoctl.eval.evaluate import evaluate_returns, summary
 from evoctl.io.metrics import read_curve
 from evoctl.learn.evocontrol import EvoControl
@@ -58,15 +58,11 @@ from evoctl.training import RunGroup
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper_run import loop_summary  # noqa: E402
 
+
 def _sizes_of(config: Path) -> list[str]:
     """A config file's settings as overrides, but its env, method, variant and seed (the cell's own)."""
-    def flat(d: dict, prefix: str = ""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from flat(v, f"{prefix}{k}.")
-            elif f"{prefix}{k}" not in ("env", "method", "variant", "seed"):
-                yield f"{prefix}{k}={json.dumps(v)}"
-    return list(flat(yaml.safe_load(config.read_text())))
+    return [f"{k}={json.dumps(v)}" for k, v in flatten(yaml.safe_load(config.read_text())).items()
+            if k not in ("env", "method", "variant", "seed")]
 
 
 BUDGETS = {

@@ -362,11 +362,12 @@ def without_result_free(cfg: "Config") -> "Config":
     return Config.model_validate(data)
 
 
-def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
+def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as {dotted key: value}."""
     out = {}
     for k, v in data.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -374,7 +375,7 @@ def _flat(data: dict, prefix: str = "") -> dict[str, Any]:
 
 def result_differences(a: Config, b: Config) -> list[str]:
     """The dotted keys, outside RESULT_FREE, whose values differ between `a` and `b`."""
-    fa, fb = _flat(a.model_dump(mode="json")), _flat(b.model_dump(mode="json"))
+    fa, fb = flatten(a.model_dump(mode="json")), flatten(b.model_dump(mode="json"))
     return [k for k in fa if not result_free(k) and fa[k] != fb.get(k)]
 
 

@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import re
 import runpy
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -136,9 +134,9 @@ def test_ablation_rows_that_disagree_with_their_name_are_refused():
         build_cells([row("j1-reacher1d-pd_position", "pd_position", [1.0])])
 
 
-def test_cells_at_once_each_get_a_command_and_share_the_jsonl_whole(reproduce, capsys, tmp_path):
+def test_cells_at_once_each_get_a_command_that_finds_their_cell(reproduce, capsys, tmp_path):
     """`--jobs N` runs each cell as `reproduce.py --cell NAME` (found among the same tables, envs and rows) and
-    records N beside its wall time; rows written by processes at once arrive as whole lines."""
+    records N beside its wall time."""
     ns = runpy.run_path(str(ROOT / "benchmarks" / "reproduce.py"), run_name="reproduce")
     args = ns["argparse"].Namespace(budget="paper", table=["3"], seeds=[0, 1], out=str(tmp_path), jobs=3,
                                     envs=["ant"], only=["random"], kp=None, pop_sizes=None, runs_dir=None)
@@ -148,12 +146,23 @@ def test_cells_at_once_each_get_a_command_and_share_the_jsonl_whole(reproduce, c
     assert dry_run(reproduce, capsys, tmp_path, *cmd[cmd.index("--budget"):cmd.index("--seeds")],
                    "--cell", "t3-ant-random", "--envs", "ant") == {"t3-ant-random": "env=ant method=random",
                                                                    "_skipped": ""}
-    path = tmp_path / "rows.jsonl"
-    writer = (f"import runpy, sys; append = runpy.run_path({str(ROOT / 'benchmarks' / 'reproduce.py')!r}, "
-              f"run_name='reproduce')['append_row']\n"
-              f"for i in range(20): append(__import__('pathlib').Path({str(path)!r}), "
-              f"{{'name': sys.argv[1], 'i': i, 'returns': [0.5] * 40000}})")
-    procs = [subprocess.Popen([sys.executable, "-c", writer, f"w{k}"]) for k in range(3)]
-    assert [p.wait() for p in procs] == [0, 0, 0]
-    rows = [json.loads(line) for line in path.read_text().splitlines()]
-    assert sorted((r["name"], r["i"]) for r in rows) == [(f"w{k}", i) for k in range(3) for i in range(20)]
+
+
+def test_cells_at_once_run_n_at_a_time_and_a_failed_cell_is_named(tmp_path, capsys):
+    """`run_at_once` keeps `--jobs` cell processes going until every missing cell ran (the cell processes stand in
+    here: each notes when it started and ended), skips measured cells, and stops naming the cells that failed."""
+    ns = runpy.run_path(str(ROOT / "benchmarks" / "reproduce.py"), run_name="reproduce")
+    log = tmp_path / "spans"
+    child = ("import sys, time; t = time.time(); time.sleep(0.4); "
+             f"open({str(log)!r}, 'a').write(f'{{sys.argv[1]}} {{t}} {{time.time()}}\\n'); "
+             "sys.exit(3 if sys.argv[1] == 'c3' else 0)")
+    # (run_path's namespace is a copy of the script's globals: the function's own are patched)
+    ns["run_at_once"].__globals__["cell_command"] = lambda args, cell: [ns["sys"].executable, "-c", child, cell]
+    args = ns["argparse"].Namespace(jobs=2, seeds=[0], time_limit=None)
+    cells = [(f"c{i}", []) for i in range(5)]
+    with pytest.raises(SystemExit, match="cells that failed: c3$"):
+        ns["run_at_once"](cells, args, {"c1-s0": "measured"}, start=0.0)
+    spans = {name: (float(a), float(b)) for name, a, b in (ln.split() for ln in log.read_text().splitlines())}
+    assert sorted(spans) == ["c0", "c2", "c3", "c4"]  # c1 was measured
+    at_once = max(sum(a <= t < b for a, b in spans.values()) for t, _ in spans.values())
+    assert at_once == 2
