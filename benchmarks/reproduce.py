@@ -385,7 +385,8 @@ def main(argv=None) -> int:
                     help="Table 3's envs (default all); J.1's and J.3.1's (default reacher1d)")
     ap.add_argument("--dry-run", action="store_true", help="list the cells that would run, and stop")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--only", nargs="+", default=None, choices=[name for name, _ in METHODS], metavar="ROW",
+                    help="these rows alone: " + " ".join(name for name, _ in METHODS))
     ap.add_argument("--kp", type=float, nargs="+", default=None, help=f"Table 5's Kp values (default {TABLE5_KP})")
     ap.add_argument("--pop-sizes", type=int, nargs="+", default=None,
                     help=f"J.3's es_pop_size sweep (default the paper's {J3_POP_SIZES})")

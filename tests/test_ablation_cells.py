@@ -63,6 +63,10 @@ def test_dry_run_lists_the_ablation_cells_with_their_overrides(reproduce, capsys
                                                            for p in paper.J3_POP_SIZES]
     assert "rho_es.pop_size=96 rho_es.rollouts=1" in cells["j8a-reacher1d-pd_position"]
     assert not any(c.startswith(("j1", "j10")) for c in cells)
+    # a cell's name where a row's is wanted matches nothing: refused, naming the rows, rather than running nothing
+    with pytest.raises(SystemExit) as refused:
+        reproduce(["--dry-run", "--out", str(tmp_path), "--only", "t3-ant-random"])
+    assert refused.value.code == 2 and "choose from 'evocontrol-full_state'" in capsys.readouterr().err
 
 
 def row(name, method, returns, env="reacher1d", variant=None, **extra):
