@@ -20,7 +20,8 @@ Table 3's order (the most informative cells first): EvoControl (Full State) and 
 non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
 seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
 fresh machine too) goes on where the last one stopped, and a cell whose run directory is there unfinished (cut off
-by a time limit or a lost machine) continues from its newest checkpoint; `--dry-run` lists what would run. `--jobs N` trains N
+by a time limit or a lost machine) continues from its newest checkpoint; `--dry-run` lists what would run. While a cell trains, stderr gets its status lines, each named by the cell (at
+each section's end, and every EVOCTL_STATUS_EVERY seconds). `--jobs N` trains N
 cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU cores that compile:
 a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's minutes are measured
 with `--jobs 1`, or benchmarks/paper_run.py).
@@ -48,11 +49,13 @@ from pathlib import Path
 import jax
 import yaml
 
+from evoctl.cli import status_every
 from evoctl.config import flatten, load_config
 from evoctl.eval.evaluate import evaluate_returns, summary
 from evoctl.io.metrics import read_curve
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.seeds import seed_state
+from evoctl.training.progress import reporter
 from evoctl.training import RunGroup
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -306,6 +309,21 @@ def run_at_once(jobs, args, measured: dict, start: float) -> None:
         raise SystemExit(f"cells that failed: {' '.join(failed)}")
 
 
+class CellLines:
+    """stderr, each line named by its cell. Not a terminal, so the reporter prints status lines, not a bar."""
+
+    def __init__(self, cell: str):
+        self.cell, self.at_line_start = cell, True
+
+    def write(self, text: str) -> None:
+        for part in text.splitlines(keepends=True):  # print() writes a line and its newline in two calls
+            sys.stderr.write(f"{self.cell}: {part}" if self.at_line_start else part)
+            self.at_line_start = part.endswith("\n")
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
 def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start: float) -> list[Path]:
     """Each cell in turn: its missing seeds trained together and evaluated (J.10's: evaluated again), a row per seed
     appended to `log_path`. Returns the seeds' run directories."""
@@ -351,7 +369,9 @@ def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start:
                   flush=True)
         else:
             run, state = RunGroup.create(run_dir, cfg), None
-        state = run.train(state)
+        # Status lines named by the cell (plain lines, also on a terminal: --jobs runs several cells at once).
+        with reporter(run.ec.schedule, run.progress(state), CellLines(cell), status_every(None)) as progress:
+            state = run.train(state, progress=progress)
         # A continued cell: its earlier attempts' loop time (to their last checkpoint) plus this attempt's.
         train_s = time.monotonic() - t + (resumed or 0.0)
         loop = loop_summary(run_dir)  # the seeds' units run together: one split for the cell

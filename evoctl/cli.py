@@ -152,7 +152,6 @@ def _train_loop(cfg, args, open_run, stop) -> int:
     """Start the executor (Ray, unless in-process) first, then `open_run() -> (run, state)`: a cluster that cannot
     be reached leaves no run directory behind. The progress goes to stderr: a bar on a terminal, else status lines.
     `stop`: the StopSignals the loop polls."""
-    from evoctl.learn.schedule import PPO_PHASE
     from evoctl.runtime.environment import runtime_line
     from evoctl.training.progress import reporter
 
@@ -161,9 +160,7 @@ def _train_loop(cfg, args, open_run, stop) -> int:
     stop.install()  # again: Ray's ray.init sets a SIGTERM handler of its own
     try:
         run, state = open_run()
-        schedule = run.ec.schedule
-        start = run.progress(state) if state is not None else schedule.progress(0, PPO_PHASE, 0, schedule.alphas[0])
-        with reporter(schedule, start, sys.stderr, args.status_every) as progress:
+        with reporter(run.ec.schedule, run.progress(state), sys.stderr, args.status_every) as progress:
             run.train(state, executor, progress=progress, should_stop=stop)
     finally:
         executor.close()

@@ -47,8 +47,11 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
             should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
     capsys.readouterr()
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert "continue: " in out and "from " in out
+    # progress while it trains: status lines named by the cell (one at each section's end and at the end)
+    status = [line for line in err.splitlines() if line.startswith(f"{CELL}: ")]
+    assert len(status) >= 2 and all("env steps" in line and line.count(CELL) == 1 for line in status)
     cut = rows(tmp_path)
     assert [r["name"] for r in cut] == [f"{CELL}-s{s}" for s in SEEDS]
     assert len({json.dumps(r["returns"]) for r in cut}) == 2  # two seeds, two different evaluations

@@ -29,7 +29,7 @@ from evoctl.config import Config
 from evoctl.io.checkpoint import CheckpointManager
 from evoctl.io.metrics import CURVE_KIND, MetricsLogger
 from evoctl.learn.evocontrol import EvoState
-from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, read_progress
+from evoctl.learn.schedule import DONE, ES_PHASE, PHASE_NAMES, PHASE_OF_NAME, PPO_PHASE, read_progress
 from evoctl.runtime.environment import runtime_info
 from evoctl.runtime.units import units_for
 from evoctl.training.curve import LearningCurve
@@ -103,8 +103,12 @@ class Run:
         run.rejected = opened.rejected
         return run, opened.state, opened.warnings
 
-    def progress(self, state: EvoState) -> dict:
-        return read_progress(self.ec.schedule, state)[0]
+    def progress(self, state: EvoState | None) -> dict:
+        """Where `state` stands in the schedule; None: a run not started (its first PPO update next)."""
+        schedule = self.ec.schedule
+        if state is None:
+            return schedule.progress(0, PPO_PHASE, 0, schedule.alphas[0])
+        return read_progress(schedule, state)[0]
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
     def save(self, state: EvoState, wall_time: float) -> Path:
