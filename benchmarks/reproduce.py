@@ -18,13 +18,14 @@ steps), J.8 (Tables 26-27, `j8a-reacher1d-ROW`, `j8b-...`: rho trained by PGPE, 
 
 Table 3's order (the most informative cells first): EvoControl (Full State) and the six
 non-EvoControl rows on every env, Ant first and Reacher 1D last; then the other five EvoControl variants. A cell's
-seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a
-fresh machine too) goes on where the last one stopped, and a cell whose run directory is there unfinished (cut off
-by a time limit or a lost machine) continues from its newest checkpoint; `--dry-run` lists what would run. While a cell trains, stderr gets its status lines, each named by the cell (at
-each section's end, and every EVOCTL_STATUS_EVERY seconds). `--jobs N` trains N
-cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU cores that compile:
-a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's minutes are measured
-with `--jobs 1`, or benchmarks/paper_run.py).
+seeds train together, in one run (`seeds`: one program, the seed a batch axis), in RUN_DIR/s<seed> each. A cell
+already in one of OUT's jsonl files for this budget (any device) is skipped, so a later run (on a fresh machine too)
+goes on where the last one stopped, and a cell whose run directory is there unfinished (cut off by a time limit or a
+lost machine) continues from its newest checkpoint; `--dry-run` lists what would run. While a cell trains, stderr
+gets its status lines, each named by the cell (at each section's end, and every EVOCTL_STATUS_EVERY seconds).
+`--jobs N` trains N cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU
+cores that compile: a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's
+minutes are measured with `--jobs 1`, or benchmarks/paper_run.py).
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
@@ -55,8 +56,8 @@ from evoctl.eval.evaluate import evaluate_returns, summary
 from evoctl.io.metrics import read_curve
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.seeds import seed_state
-from evoctl.training.progress import reporter
 from evoctl.training import RunGroup
+from evoctl.training.progress import reporter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper_run import loop_summary  # noqa: E402
