@@ -13,6 +13,10 @@
 #   bash benchmarks/gpu_benchmarks.sh S OUT   # suite_speed.py on every Brax env (SUITE_ENVS to choose), its programs
 #                                             # first compiled five envs at a time into a shared cache, then timed
 #                                             # one env at a time from that cache (about 1 + 0.5 min an env pair)
+#   bash benchmarks/gpu_benchmarks.sh V OUT   # MJX solver options (SOLVER_SET, default env_options.ls_iterations=8)
+#                                             # against brax's settings: ES generation and PPO update on the envs
+#                                             # with a 50-step line search (SUITE_ENVS, default halfcheetah hopper
+#                                             # walker2d)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
@@ -20,7 +24,7 @@
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B, T, M, S or R}
+part=${1:?A, A1, A2, A3, B, T, M, S, V or R}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -108,6 +112,31 @@ S)
   # shellcheck disable=SC2086
   timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --out "$out" 2>&1 | tee "$out/suite_speed.out"
   ;;
+V)
+  # MJX solver options (env_options) on the envs whose MJCF keeps 4 solver iterations and a 50-step line search:
+  # the ES generation and the PPO update with brax's settings and with SOLVER_SET, each env and setting compiled
+  # in its own process into a shared cache, then timed one setting after the other (docs/performance.md, 2.4).
+  envs=${SUITE_ENVS:-halfcheetah hopper walker2d}
+  solver_set=${SOLVER_SET:-env_options.ls_iterations=8}
+  tag=$(echo "${solver_set#env_options.}" | tr -c 'a-z0-9\n' '-')
+  export JAX_COMPILATION_CACHE_DIR=$runs/suite-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  for env in $envs; do
+    for set in "" "--set $solver_set"; do
+      # shellcheck disable=SC2086  # $set is an option and its value
+      name=$env${set:+-$tag}
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
+        --parts es ppo $set --out "$runs/solver-warm" --name "warm-$name" > "$runs/solver-$name.log" 2>&1 &
+    done
+  done
+  wait
+  echo "compiled after $(( $(date +%s) - t0 )) s"
+  # shellcheck disable=SC2086
+  timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs $envs --parts es ppo --out "$out" \
+    --name suite_speed-solver-brax 2>&1 | tee "$out/suite_speed-solver.out"
+  # shellcheck disable=SC2086
+  timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --parts es ppo --set "$solver_set" --out "$out" \
+    --name "suite_speed-solver-$tag" 2>&1 | tee -a "$out/suite_speed-solver.out"
+  ;;
 R)
   cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
   tables=$runs/tables
@@ -118,6 +147,6 @@ R)
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
   ;;
-*) echo "part: A, A1, A2, A3, B, T, M, S or R, got $part" >&2; exit 2 ;;
+*) echo "part: A, A1, A2, A3, B, T, M, S, V or R, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"

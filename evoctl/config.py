@@ -55,6 +55,7 @@ ENVS = (
     "reacher",
     "walker2d",
 )
+REACHERS = ENVS[:2]  # built from evoctl's own MJCF; the rest are brax's
 ENV_LABELS = {  # the paper's names (Table 3)
     "reacher1d": "Reacher 1D",
     "safety_reacher": "Safety Critical Reacher",
@@ -129,6 +130,17 @@ class EnvOptions(_Strict):
         None, gt=0, description="reacher1d: the reward's tip radius in m; default the MJCF's fingertip (0.11). 0.2, "
         "link0's end, gives the paper's Table 24 returns (benchmarks/results/README.md); R is the same either way")
     obstacle_prob: float = Field(0.25, ge=0, le=1, description="safety_reacher: probability the obstacle is in the path")
+    # MJX solver options of a Brax suite env; None keeps the model's own (brax's). docs/performance.md (section 2.4)
+    # has what each measured: they trade exactness for speed, which MuJoCo's defaults do not.
+    jacobian: Literal["dense", "sparse", "auto"] | None = Field(
+        None, description="suite envs: MJX's constraint Jacobian / mass matrix layout (sparse: no batched Cholesky)")
+    solver_iterations: int | None = Field(None, gt=0, description="suite envs: constraint solver iterations")
+    ls_iterations: int | None = Field(None, gt=0, description="suite envs: line-search iterations per solver iteration")
+
+    def solver_options(self) -> dict:
+        """The MJX solver options set here, as MjOption fields (empty: the model's own)."""
+        names = {"jacobian": "jacobian", "solver_iterations": "iterations", "ls_iterations": "ls_iterations"}
+        return {opt: getattr(self, key) for key, opt in names.items() if getattr(self, key) is not None}
 
 
 class PPOConfig(_Strict):
@@ -322,6 +334,11 @@ class Config(_Strict):
             raise ValueError("budget_pop_size: only used with budget: low_level_steps or sequential_steps")
         if self.high_level == "pgpe" and self.method == "random":
             raise ValueError("high_level: random has no rho to train")
+        if self.env in REACHERS and self.env_options.solver_options():
+            key = next(k for k in ("jacobian", "solver_iterations", "ls_iterations")
+                       if getattr(self.env_options, k) is not None)
+            raise ValueError(f"env_options.{key}: only the Brax suite envs take solver options; {self.env}'s are in "
+                             "its MJCF")
         return self
 
     def seed_config(self, seed: int) -> "Config":

@@ -167,3 +167,13 @@ def test_tensorboard_shows_each_step_once_after_a_resume(tmp_path):
     }
     parquet = {(r["kind"], r["name"], r["step"]): r["value"] for r in read_metrics(tmp_path)}
     assert {(f"{k}/{n}", s): v for (k, n, s), v in parquet.items()} == values  # TensorBoard shows the parquet file
+
+
+def test_solver_options_are_a_suite_envs_and_a_reacher_refuses_them(capsys):
+    cfg = load_config(TINY, ["env=hopper", "env_options.ls_iterations=8", "env_options.jacobian=sparse"])
+    assert cfg.env_options.solver_options() == {"jacobian": "sparse", "ls_iterations": 8}
+    assert load_config(TINY, ["env=hopper"]).env_options.solver_options() == {}  # brax's own
+    assert main(["config", TINY, "--set", "env=reacher1d", "--set", "env_options.solver_iterations=2"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "evoctl: error: env_options.solver_iterations: only the Brax suite envs take solver options; reacher1d's "
+        "are in its MJCF"]

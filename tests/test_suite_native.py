@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from evoctl.config import EnvOptions
 from evoctl.control import pd
 from evoctl.envs import build_env
 
@@ -202,3 +203,38 @@ def test_kd_rule_critically_damps_each_ant_joint():
         assert dev_damped < 0.015, summary
         assert dev_discrete < 1e-11, summary
         assert half_overshoot > 0.01, summary  # the overshoot bound can fail: zeta 0.5 breaks it
+
+
+def test_solver_options_reach_mjx_and_a_line_search_cap_keeps_halfcheetah_bits():
+    """`env_options` solver overrides set the MuJoCo model and the MJX model alike, and a line-search cap of 8 gives
+    HalfCheetah bitwise brax's trajectories (cap 50) over 1000 steps of the PD position law with contacts. That is
+    the evidence docs/performance.md (section 2.4) gives for the option, not a proof: a few percent of HalfCheetah's
+    line searches run 24-25 iterations under cap 50, and ended where the capped ones did in these rollouts."""
+    options = EnvOptions(ls_iterations=8, jacobian="sparse", solver_iterations=2)
+    capped = build_env("halfcheetah", options=options)
+    for opt in (capped.mj_model.opt, capped.sys.opt):
+        assert (int(opt.ls_iterations), int(opt.iterations)) == (8, 2)
+    assert capped.mj_model.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    assert float(capped.sys.opt.timestep) == pytest.approx(capped.mj_model.opt.timestep) == pytest.approx(0.002)
+
+    default = build_env("halfcheetah")
+    assert (default.mj_model.opt.ls_iterations, default.mj_model.opt.iterations) == (50, 4)
+    ls_only = build_env("halfcheetah", options=EnvOptions(ls_iterations=8))
+    j = default.joints
+    gains = pd.make_gains(j, 5.0)
+    targets = jnp.asarray(_pd_targets(j, 0.8, 1.0))
+
+    def rollout(env):
+        def body(s, target):
+            ps = s.pipeline_state
+            u = jnp.clip(gains.kp * (target - ps.qpos[j.qpos_idx]) - gains.kd * ps.qvel[j.qvel_idx],
+                         j.ctrl_low, j.ctrl_high)
+            s = env.step(s, u)
+            return s, (s.pipeline_state.qpos, s.pipeline_state._impl.ncon)
+
+        return jax.device_get(jax.jit(lambda s: jax.lax.scan(body, s, targets)[1])(env.reset(jax.random.PRNGKey(3))))
+
+    (q_default, ncon), (q_capped, _) = rollout(default), rollout(ls_only)
+    assert (ncon > 0).mean() > 0.2, "the feet should be on the ground"
+    assert np.ptp(q_default[:, j.qpos_idx], axis=0).min() > 0.4, "every joint should move"
+    np.testing.assert_array_equal(q_capped, q_default)

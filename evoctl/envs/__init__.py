@@ -15,7 +15,7 @@ ENV_NAMES = ENVS  # evoctl's reachers, then brax's suite (SUITE), in the config'
 
 def build_env(name: str, episode_steps: int = 1000, timestep: float = 0.002, options=None) -> ControlEnv:
     """The env `name` with `episode_steps` low-level steps of `timestep` seconds; `options`: the config's
-    `env_options` (only the reachers read them)."""
+    `env_options` (the reachers' own options; a suite env's MJX solver options)."""
     if name == Reacher1D.name:
         return Reacher1D(episode_steps, timestep, fixed_goal=bool(options and options.fixed_goal),
                          tip_radius=options.tip_radius if options is not None else None)
@@ -23,7 +23,7 @@ def build_env(name: str, episode_steps: int = 1000, timestep: float = 0.002, opt
         prob = options.obstacle_prob if options is not None else 0.25
         return SafetyReacher(episode_steps, timestep, obstacle_prob=prob)
     if name in SUITE:
-        return BraxSuiteEnv(name, episode_steps, timestep)
+        return BraxSuiteEnv(name, episode_steps, timestep, options.solver_options() if options is not None else None)
     raise KeyError(f"unknown env {name!r}; known: {', '.join(ENV_NAMES)}")
 
 

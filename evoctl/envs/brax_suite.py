@@ -30,7 +30,7 @@ import numpy as np
 from brax import envs as brax_envs
 from brax.envs.base import PipelineEnv, State
 
-from evoctl.envs.base import ControlEnv, joint_spec, loading_without_copies
+from evoctl.envs.base import ControlEnv, brax_system, joint_spec, loading_without_copies
 
 
 @dataclass(frozen=True)
@@ -66,14 +66,25 @@ SUITE: dict[str, SuiteSpec] = {s.name: s for s in (
 )}
 
 
-def build_brax_env(name: str, timestep: float, **kwargs) -> brax_envs.PipelineEnv:
+JACOBIANS = {"dense": mujoco.mjtJacobian.mjJAC_DENSE, "sparse": mujoco.mjtJacobian.mjJAC_SPARSE,
+             "auto": mujoco.mjtJacobian.mjJAC_AUTO}
+
+
+def build_brax_env(name: str, timestep: float, solver: dict | None = None, **kwargs) -> brax_envs.PipelineEnv:
     """brax's env `name` (MJX backend, one physics step a step) at `timestep`: the MJX model's and the MuJoCo model's
-    option both, so native MuJoCo and `describe` see what MJX runs."""
+    option both, so native MuJoCo and `describe` see what MJX runs. `solver`: MjOption fields to override
+    (`EnvOptions.solver_options`); the MJX model is then rebuilt from the MuJoCo model, since the Jacobian's layout
+    is fixed when MJX takes a model."""
     with loading_without_copies(), mujoco_warnings_as_python_warnings():
         env = brax_envs.get_environment(name, backend="mjx", n_frames=1, **kwargs)
     mj_model = mirror_options(env.sys)
     mj_model.opt.timestep = timestep
-    env.sys = env.sys.tree_replace({"opt.timestep": timestep}).replace(mj_model=mj_model)
+    if solver:
+        for field, value in solver.items():
+            setattr(mj_model.opt, field, JACOBIANS[value] if field == "jacobian" else value)
+        env.sys = brax_system(mj_model)
+    else:
+        env.sys = env.sys.tree_replace({"opt.timestep": timestep}).replace(mj_model=mj_model)
     return env
 
 
@@ -104,12 +115,12 @@ def mirror_options(sys) -> mujoco.MjModel:
 class BraxSuiteEnv(ControlEnv):
     """One brax suite env behind evoctl's ControlEnv interface (see the module docstring)."""
 
-    def __init__(self, name: str, episode_steps: int = 1000, timestep: float = 0.002):
+    def __init__(self, name: str, episode_steps: int = 1000, timestep: float = 0.002, solver: dict | None = None):
         spec = SUITE[name]
         self.spec = spec
         self.name = name
         self.observation_dim = spec.observation_dim
-        self.brax_env = build_brax_env(name, timestep, **dict(spec.brax_kwargs))
+        self.brax_env = build_brax_env(name, timestep, solver, **dict(spec.brax_kwargs))
         self.mj_model = self.brax_env.sys.mj_model
         self.joints = action_units(joint_spec(self.mj_model), self.mj_model, spec.normalised_actions)
         self.episode_steps = episode_steps
