@@ -208,8 +208,8 @@ def test_kd_rule_critically_damps_each_ant_joint():
 def test_solver_options_reach_mjx_and_a_line_search_cap_keeps_halfcheetah_bits():
     """`env_options` solver overrides set the MuJoCo model and the MJX model alike, and a line-search cap of 8 gives
     HalfCheetah bitwise brax's trajectories (cap 50) over 1000 steps of the PD position law with contacts. That is
-    the evidence docs/performance.md (section 2.4) gives for the option, not a proof: a few percent of HalfCheetah's
-    line searches run 24-25 iterations under cap 50, and ended where the capped ones did in these rollouts."""
+    the evidence docs/performance.md (section 2.4) gives for the option, not a proof: 18 % of HalfCheetah's line
+    searches run 24-25 iterations under cap 50, and every one longer than 4 ended without moving the solver."""
     options = EnvOptions(ls_iterations=8, jacobian="sparse", solver_iterations=2)
     capped = build_env("halfcheetah", options=options)
     for opt in (capped.mj_model.opt, capped.sys.opt):
