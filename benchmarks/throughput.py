@@ -97,6 +97,29 @@ def physics_loop(ec: EvoControl, with_nn: bool, steps: int, per_member: bool = F
     return jax.jit(jax.vmap(run) if per_member else run)
 
 
+def replay_loop(ec: EvoControl, with_nn: bool):
+    """jit(states (members, rollouts, ...), controls (members, rollouts, steps, n), flats (members, P)) -> (states,
+    acc): env.step along recorded controls, nothing else; with `with_nn` each member's beta_NN is also evaluated on
+    every step's observation (summed into `acc`, so XLA keeps it, but not applied: the trajectory stays the
+    recorded one). The physics of an ES generation's own trajectories, with and without the network's cost."""
+    env, beta = ec.bilevel.env, ec.bilevel.beta
+
+    def member(states, controls, flat):
+        params = beta.unravel(flat)
+        zeros = jnp.zeros(env.action_size)
+
+        def body(carry, u):
+            s, acc = carry
+            if with_nn:
+                obs = jnp.concatenate([s.obs, jnp.zeros(beta.input_size - s.obs.shape[-1])])
+                acc = acc + jnp.sum(beta.command(params, obs, zeros, zeros))
+            return (env.step(s, u), acc), None
+
+        return jax.vmap(lambda s, us: jax.lax.scan(body, (s, jnp.zeros(())), us)[0])(states, controls)
+
+    return jax.jit(jax.vmap(member))
+
+
 def reset_states(ec: EvoControl, batch: int):
     env = ec.bilevel.env
     return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), batch))
