@@ -34,7 +34,8 @@ CKPT = FIXTURE / EXPECTED["checkpoint"]
 # with low_level: ppo, appendix J.1); eval.every and eval.curve_episodes are result-free (the learning curve);
 # env_options.tip_radius None scores the fingertip, as before.
 ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes",
-                                  "env_options.tip_radius"} | {
+                                  "env_options.tip_radius", "env_options.jacobian", "env_options.solver_iterations",
+                                  "env_options.ls_iterations"} | {
     f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",
                             "chunk")} | {"low_level"} | {f"low_ppo.{k}" for k in config.LowLevelPPOConfig.model_fields}
 
