@@ -13,7 +13,8 @@
 #   bash benchmarks/gpu_benchmarks.sh S OUT   # suite_speed.py on every Brax env (SUITE_ENVS to choose), its programs
 #                                             # first compiled five envs at a time into a shared cache, then timed
 #                                             # one env at a time from that cache (about 1 + 0.5 min an env pair)
-#   bash benchmarks/gpu_benchmarks.sh V OUT   # MJX solver options (SOLVER_SET, default env_options.ls_iterations=8)
+#   bash benchmarks/gpu_benchmarks.sh V OUT   # MJX solver options (SOLVER_SET, default env_options.ls_iterations=8;
+#                                             # several KEY=VALUE separated by spaces)
 #                                             # against brax's settings: ES generation and PPO update on the envs
 #                                             # with a 50-step line search (SUITE_ENVS, default halfcheetah hopper
 #                                             # walker2d)
@@ -113,20 +114,21 @@ S)
   timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --out "$out" 2>&1 | tee "$out/suite_speed.out"
   ;;
 V)
-  # MJX solver options (env_options) on the envs whose MJCF keeps 4 solver iterations and a 50-step line search:
-  # the ES generation and the PPO update with brax's settings and with SOLVER_SET, each env and setting compiled
-  # in its own process into a shared cache, then timed one setting after the other (docs/performance.md, 2.4).
+  # MJX solver options (env_options) on the envs whose MJCF keeps several solver iterations and a 50-step line
+  # search: the ES generation and the PPO update with brax's settings and with SOLVER_SET (KEY=VALUE ..., spaces
+  # between), each env and setting compiled in its own process into a shared cache, then timed one setting after
+  # the other (docs/performance.md, 2.4).
   envs=${SUITE_ENVS:-halfcheetah hopper walker2d}
   solver_set=${SOLVER_SET:-env_options.ls_iterations=8}
-  tag=$(echo "${solver_set#env_options.}" | tr -c 'a-z0-9\n' '-')
+  variant=()
+  for kv in $solver_set; do variant+=(--set "$kv"); done
+  tag=$(echo "$solver_set" | sed 's/env_options\.//g' | tr -c 'a-z0-9\n' '-')
   export JAX_COMPILATION_CACHE_DIR=$runs/suite-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   for env in $envs; do
-    for set in "" "--set $solver_set"; do
-      # shellcheck disable=SC2086  # $set is an option and its value
-      name=$env${set:+-$tag}
-      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
-        --parts es ppo $set --out "$runs/solver-warm" --name "warm-$name" > "$runs/solver-$name.log" 2>&1 &
-    done
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
+      --parts es ppo --out "$runs/solver-warm" --name "warm-$env" > "$runs/solver-$env.log" 2>&1 &
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
+      --parts es ppo "${variant[@]}" --out "$runs/solver-warm" --name "warm-$env-$tag" > "$runs/solver-$env-$tag.log" 2>&1 &
   done
   wait
   echo "compiled after $(( $(date +%s) - t0 )) s"
@@ -134,7 +136,7 @@ V)
   timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs $envs --parts es ppo --out "$out" \
     --name suite_speed-solver-brax 2>&1 | tee "$out/suite_speed-solver.out"
   # shellcheck disable=SC2086
-  timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --parts es ppo --set "$solver_set" --out "$out" \
+  timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --parts es ppo "${variant[@]}" --out "$out" \
     --name "suite_speed-solver-$tag" 2>&1 | tee -a "$out/suite_speed-solver.out"
   ;;
 R)
