@@ -128,7 +128,8 @@ V)
     XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
       --parts es ppo --out "$runs/solver-warm" --name "warm-$env" > "$runs/solver-$env.log" 2>&1 &
     XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
-      --parts es ppo "${variant[@]}" --out "$runs/solver-warm" --name "warm-$env-$tag" > "$runs/solver-$env-$tag.log" 2>&1 &
+      --parts es ppo "${variant[@]}" --out "$runs/solver-warm" --name "warm-$env-$tag" \
+      > "$runs/solver-$env-$tag.log" 2>&1 &
   done
   wait
   echo "compiled after $(( $(date +%s) - t0 )) s"

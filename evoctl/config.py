@@ -139,8 +139,10 @@ class EnvOptions(_Strict):
 
     def solver_options(self) -> dict:
         """The MJX solver options set here, as MjOption fields (empty: the model's own)."""
-        names = {"jacobian": "jacobian", "solver_iterations": "iterations", "ls_iterations": "ls_iterations"}
-        return {opt: getattr(self, key) for key, opt in names.items() if getattr(self, key) is not None}
+        return {opt: getattr(self, key) for key, opt in SOLVER_OPTIONS.items() if getattr(self, key) is not None}
+
+
+SOLVER_OPTIONS = {"jacobian": "jacobian", "solver_iterations": "iterations", "ls_iterations": "ls_iterations"}
 
 
 class PPOConfig(_Strict):
@@ -334,11 +336,10 @@ class Config(_Strict):
             raise ValueError("budget_pop_size: only used with budget: low_level_steps or sequential_steps")
         if self.high_level == "pgpe" and self.method == "random":
             raise ValueError("high_level: random has no rho to train")
-        if self.env in REACHERS and self.env_options.solver_options():
-            key = next(k for k in ("jacobian", "solver_iterations", "ls_iterations")
-                       if getattr(self.env_options, k) is not None)
-            raise ValueError(f"env_options.{key}: only the Brax suite envs take solver options; {self.env}'s are in "
-                             "its MJCF")
+        solver_keys = [k for k in SOLVER_OPTIONS if getattr(self.env_options, k) is not None]
+        if self.env in REACHERS and solver_keys:
+            raise ValueError(f"env_options.{solver_keys[0]}: only the Brax suite envs take solver options; "
+                             f"{self.env}'s are in its MJCF")
         return self
 
     def seed_config(self, seed: int) -> "Config":

@@ -206,8 +206,9 @@ def test_kd_rule_critically_damps_each_ant_joint():
 
 
 def test_solver_options_reach_mjx_and_a_line_search_cap_keeps_halfcheetah_bits():
-    """`env_options` solver overrides set the MuJoCo model and the MJX model alike, and a line-search cap of 8 gives
-    HalfCheetah bitwise brax's trajectories (cap 50) over 1000 steps of the PD position law with contacts. That is
+    """`env_options` solver overrides set the MuJoCo model and the MJX model alike and reach the physics (2 solver
+    iterations, which have not converged, move the trajectory), and a line-search cap of 8 gives HalfCheetah
+    bitwise brax's trajectories (cap 50) over 1000 steps of the PD position law with contacts. That is
     the evidence docs/performance.md (section 2.4) gives for the option, not a proof: 18 % of HalfCheetah's line
     searches run 24-25 iterations under cap 50, and every one longer than 4 ended without moving the solver."""
     options = EnvOptions(ls_iterations=8, jacobian="sparse", solver_iterations=2)
@@ -234,7 +235,9 @@ def test_solver_options_reach_mjx_and_a_line_search_cap_keeps_halfcheetah_bits()
 
         return jax.device_get(jax.jit(lambda s: jax.lax.scan(body, s, targets)[1])(env.reset(jax.random.PRNGKey(3))))
 
-    (q_default, ncon), (q_capped, _) = rollout(default), rollout(ls_only)
+    (q_default, ncon), (q_capped, _), (q_two_iterations, _) = rollout(default), rollout(ls_only), rollout(capped)
     assert (ncon > 0).mean() > 0.2, "the feet should be on the ground"
     assert np.ptp(q_default[:, j.qpos_idx], axis=0).min() > 0.4, "every joint should move"
+    # the options are in the stepped model (measured: 2 iterations move HalfCheetah by 0.046 rad in 1000 steps)
+    assert np.abs(q_two_iterations - q_default).max() > 1e-3
     np.testing.assert_array_equal(q_capped, q_default)
