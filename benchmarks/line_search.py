@@ -1,0 +1,137 @@
+"""How long MJX's line searches run on the Brax suite, and whether capping them changes a trajectory (CPU is enough).
+
+    python benchmarks/line_search.py [--envs halfcheetah hopper walker2d] [--drive pd random] [--cap 8]
+                                     [--episodes 8] [--steps 1000] [--out benchmarks/results]
+
+Two drives, each from brax's own reset noise: `pd`, the PD position law (Kp 5) after targets sweeping 80 % of each
+joint's range at 0.5-1.5 Hz; `random`, uniformly random torques over the full control range, each held 16 steps (the
+walkers fall and strike the ground). For each env and drive:
+  - every line search's length and whether it ended better than its start point, from MJX's solver loop
+    (`mujoco.mjx._src.solver._while_loop_scan`) wrapped with a host callback, the episodes stepped one at a time so
+    only the searches an episode needs are counted (under vmap, every one runs all `ls_iterations` steps);
+  - the episodes stepped batched with brax's settings and with `env_options.ls_iterations = CAP`: bitwise equal?
+    max |dq|, and the seconds each takes (compiled; one process, so the ratio holds on a shared machine).
+A search that does not improve leaves the solver's iterate as it was, so a cap above the longest improving search
+cannot change a trajectory. Writes OUT/line_search-<device>.json (docs/performance.md, section 2.4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from throughput import device_name, write_result  # noqa: E402
+
+from evoctl.config import EnvOptions  # noqa: E402
+from evoctl.control import pd  # noqa: E402
+from evoctl.envs import build_env  # noqa: E402
+
+HOLD = 16  # random torques change every high-level step's worth of low-level steps
+
+
+def drive_inputs(env, drive: str, episodes: int, steps: int) -> jnp.ndarray:
+    """(episodes, steps, n): PD position targets, or torques, per low-level step."""
+    j, rng = env.joints, np.random.default_rng(0)
+    if drive == "random":
+        held = rng.uniform(j.ctrl_low, j.ctrl_high, (episodes, -(-steps // HOLD), j.n))
+        return jnp.asarray(np.repeat(held, HOLD, axis=1)[:, :steps], jnp.float32)
+    t = np.arange(steps) * env.dt
+    mid, half = (j.pos_high + j.pos_low) / 2, (j.pos_high - j.pos_low) / 2
+    phase = rng.uniform(0, 2 * np.pi, (episodes, 1, j.n))
+    freq = rng.uniform(0.5, 1.5, (episodes, 1, 1))
+    return jnp.asarray(mid + 0.8 * half * np.sin(2 * np.pi * freq * t[None, :, None] + phase), jnp.float32)
+
+
+def rollout(env, drive: str):
+    """A jittable (state, inputs) -> qpos per step for one episode."""
+    j, gains = env.joints, pd.make_gains(env.joints, 5.0)
+
+    def step(s, x):
+        if drive == "pd":
+            ps = s.pipeline_state
+            x = jnp.clip(gains.kp * (x - ps.qpos[j.qpos_idx]) - gains.kd * ps.qvel[j.qvel_idx], j.ctrl_low, j.ctrl_high)
+        s = env.step(s, x)
+        return s, s.pipeline_state.qpos
+
+    return lambda s, xs: jax.lax.scan(step, s, xs)[1]
+
+
+def count_searches(env, drive: str, inputs) -> dict:
+    """Line-search lengths over the episodes, stepped one episode at a time."""
+    from mujoco.mjx._src import solver
+
+    seen: list[tuple[int, bool]] = []
+    plain = solver._while_loop_scan
+
+    def counted(cond_fun, body_fun, init_val, max_iter):
+        out = plain(cond_fun, body_fun, init_val, max_iter)
+        start = jnp.where(init_val.lo.alpha == 0, init_val.lo.cost, init_val.hi.cost)
+        improved = (out.lo.cost < start) | (out.hi.cost < start)
+        jax.debug.callback(lambda n, i: seen.append((int(n), bool(i))), out.ls_iter, improved)
+        return out
+
+    solver._while_loop_scan = counted
+    try:
+        run = jax.jit(rollout(env, drive))
+        for e in range(inputs.shape[0]):
+            jax.block_until_ready(run(env.reset(jax.random.PRNGKey(e)), inputs[e]))
+    finally:
+        solver._while_loop_scan = plain
+    lengths = collections.Counter(n for n, _ in seen)
+    return {"searches": len(seen), "by_length": {str(n): lengths[n] for n in sorted(lengths)},
+            "longest_improving": max((n for n, i in seen if i), default=0),
+            "longer_than_4_improving": sum(1 for n, i in seen if i and n > 4)}
+
+
+def capped_agreement(name: str, drive: str, inputs, cap: int, steps: int) -> dict:
+    """The batched episodes with brax's solver settings and with the line search capped at `cap`."""
+    out = {}
+    for label, options in (("brax", None), (f"ls_{cap}", EnvOptions(ls_iterations=cap))):
+        env = build_env(name, steps, options=options)
+        run = jax.jit(jax.vmap(rollout(env, drive)))
+        starts = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), inputs.shape[0]))
+        jax.block_until_ready(run(starts, inputs))  # compile
+        t0 = time.perf_counter()
+        q = np.asarray(jax.block_until_ready(run(starts, inputs)))
+        out[label] = (q, time.perf_counter() - t0)
+    (q0, s0), (q1, s1) = out.values()
+    return {"bitwise": bool(np.array_equal(q0, q1)), "max_abs_dq": float(np.abs(q0 - q1).max()),
+            "seconds_brax": round(s0, 3), f"seconds_ls_{cap}": round(s1, 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--envs", nargs="+", default=["halfcheetah", "hopper", "walker2d"])
+    ap.add_argument("--drive", nargs="+", default=["pd", "random"], choices=["pd", "random"])
+    ap.add_argument("--cap", type=int, default=8)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--out", default="benchmarks/results")
+    args = ap.parse_args()
+    result = {"device": device_name(), "jax": jax.__version__, "episodes": args.episodes, "steps": args.steps,
+              "cap": args.cap, "runs": []}
+    for name in args.envs:
+        env = build_env(name, args.steps)
+        opt = env.mj_model.opt
+        for drive in args.drive:
+            inputs = drive_inputs(env, drive, args.episodes, args.steps)
+            row = {"env": name, "drive": drive, "solver_iterations": int(opt.iterations),
+                   "ls_iterations": int(opt.ls_iterations), **count_searches(env, drive, inputs),
+                   **capped_agreement(name, drive, inputs, args.cap, args.steps)}
+            result["runs"].append(row)
+            print(f"{name} {drive}: {row['searches']} searches, longest improving {row['longest_improving']}, "
+                  f"cap {args.cap} bitwise {row['bitwise']} (max |dq| {row['max_abs_dq']:.1e}), "
+                  f"{row['seconds_brax']} -> {row[f'seconds_ls_{args.cap}']} s", flush=True)
+            write_result(args.out, "line_search", result)
+
+
+if __name__ == "__main__":
+    main()
