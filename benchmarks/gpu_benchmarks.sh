@@ -18,6 +18,9 @@
 #                                             # against brax's settings: ES generation and PPO update on the envs
 #                                             # with a 50-step line search (SUITE_ENVS, default halfcheetah hopper
 #                                             # walker2d)
+#   bash benchmarks/gpu_benchmarks.sh G OUT   # groups of seeds (issue 20): the whole paper-budget run, cold, with 1, 3
+#                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
+#                                             # reacher1d ant), one process each; about 60/90/170 s and 2-3 min an Ant run
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
@@ -25,7 +28,7 @@
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B, T, M, S, V or R}
+part=${1:?A, A1, A2, A3, B, T, M, S, V, G or R}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -140,6 +143,20 @@ V)
   timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --parts es ppo "${variant[@]}" --out "$out" \
     --name "suite_speed-solver-$tag" 2>&1 | tee -a "$out/suite_speed-solver.out"
   ;;
+G)
+  # One seed first, so a cut part still leaves each env's baseline beside its groups. The learning curve is off
+  # (eval.every=0): it runs between units on one device, and what it costs is measured apart.
+  for env in ${GROUP_ENVS:-reacher1d ant}; do
+    config=configs/reacher1d.yaml; counts="1 3 8"
+    [ "$env" != reacher1d ] && config=configs/brax/$env.yaml && counts="1 3"
+    for n in $counts; do
+      [ "$(left)" -lt 60 ] && break 2
+      group=(); [ "$n" -gt 1 ] && group=(--set "seeds=[$(seq -s, 0 $(( n - 1 )))]")  # 1: a plain run
+      timeout "$(left)" python3 benchmarks/paper_run.py --config "$config" --runs cold --set eval.every=0 \
+        "${group[@]}" --name "paper_run-$env-seeds$n" --out "$out" 2>&1 | tail -2 | tee -a "$out/seeds.out"
+    done
+  done
+  ;;
 R)
   cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
   tables=$runs/tables
@@ -150,6 +167,6 @@ R)
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
   ;;
-*) echo "part: A, A1, A2, A3, B, T, M, S, V or R, got $part" >&2; exit 2 ;;
+*) echo "part: A, A1, A2, A3, B, T, M, S, V, G or R, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"
