@@ -10,7 +10,8 @@ walkers fall and strike the ground). For each env and drive:
     (`mujoco.mjx._src.solver._while_loop_scan`) wrapped with a host callback, the episodes stepped one at a time so
     only the searches an episode needs are counted (under vmap, every one runs all `ls_iterations` steps);
   - the episodes stepped batched with brax's settings and with `env_options.ls_iterations = CAP`: bitwise equal?
-    max |dq|, and the seconds each takes (compiled; one process, so the ratio holds on a shared machine).
+    max |dq|, where each episode that differs first parts (step and size), and the seconds each takes
+    (compiled; one process, so the ratio holds on a shared machine).
 A search that does not improve leaves the solver's iterate as it was, so a cap above the longest improving search
 cannot change a trajectory. Writes OUT/line_search-<device>.json (docs/performance.md, section 2.4).
 """
@@ -91,19 +92,23 @@ def count_searches(env, drive: str, inputs) -> dict:
             "longer_than_4_improving": sum(1 for n, i in seen if i and n > 4)}
 
 
-def capped_agreement(name: str, drive: str, inputs, cap: int, steps: int) -> dict:
-    """The batched episodes with brax's solver settings and with the line search capped at `cap`."""
+def capped_agreement(env, drive: str, inputs, cap: int) -> dict:
+    """The batched episodes with brax's solver settings (`env`) and with the line search capped at `cap`."""
+    capped = build_env(env.name, inputs.shape[1], options=EnvOptions(ls_iterations=cap))
     out = {}
-    for label, options in (("brax", None), (f"ls_{cap}", EnvOptions(ls_iterations=cap))):
-        env = build_env(name, steps, options=options)
-        run = jax.jit(jax.vmap(rollout(env, drive)))
-        starts = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), inputs.shape[0]))
+    for label, e in (("brax", env), (f"ls_{cap}", capped)):
+        run = jax.jit(jax.vmap(rollout(e, drive)))
+        starts = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), inputs.shape[0]))
         jax.block_until_ready(run(starts, inputs))  # compile
         t0 = time.perf_counter()
         q = np.asarray(jax.block_until_ready(run(starts, inputs)))
         out[label] = (q, time.perf_counter() - t0)
     (q0, s0), (q1, s1) = out.values()
-    return {"bitwise": bool(np.array_equal(q0, q1)), "max_abs_dq": float(np.abs(q0 - q1).max()),
+    apart = np.abs(q0 - q1).max(axis=2)  # (episodes, steps)
+    # where each differing episode first parts, and by how much then and at its end (growth, not the source)
+    parted = [{"episode": e, "step": int(np.argmax(apart[e] > 0)), "first_abs_dq": float(apart[e][apart[e] > 0][0]),
+               "last_abs_dq": float(apart[e, -1])} for e in range(len(apart)) if apart[e].any()]
+    return {"bitwise": bool(np.array_equal(q0, q1)), "max_abs_dq": float(apart.max()), "parted": parted,
             "seconds_brax": round(s0, 3), f"seconds_ls_{cap}": round(s1, 3)}
 
 
@@ -125,7 +130,7 @@ def main() -> None:
             inputs = drive_inputs(env, drive, args.episodes, args.steps)
             row = {"env": name, "drive": drive, "solver_iterations": int(opt.iterations),
                    "ls_iterations": int(opt.ls_iterations), **count_searches(env, drive, inputs),
-                   **capped_agreement(name, drive, inputs, args.cap, args.steps)}
+                   **capped_agreement(env, drive, inputs, args.cap)}
             result["runs"].append(row)
             print(f"{name} {drive}: {row['searches']} searches, longest improving {row['longest_improving']}, "
                   f"cap {args.cap} bitwise {row['bitwise']} (max |dq| {row['max_abs_dq']:.1e}), "
