@@ -20,7 +20,8 @@
 #                                             # walker2d)
 #   bash benchmarks/gpu_benchmarks.sh G OUT   # groups of seeds (issue 20): the whole paper-budget run, cold, with 1, 3
 #                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
-#                                             # reacher1d ant), one process each; about 60/90/170 s and 2-3 min an Ant run
+#                                             # reacher1d ant), one process each (H100: 59 and 90 s for 1 and 3
+#                                             # Reacher 1D seeds; 8 seeds and Ant not timed yet)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
