@@ -20,8 +20,9 @@
 #                                             # walker2d)
 #   bash benchmarks/gpu_benchmarks.sh G OUT   # groups of seeds (issue 20): the whole paper-budget run, cold, with 1, 3
 #                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
-#                                             # reacher1d ant), one process each (H100: 59 and 90 s for 1 and 3
-#                                             # Reacher 1D seeds; 8 seeds and Ant not timed yet)
+#                                             # reacher1d ant; REACHER1D_SEEDS for the Reacher 1D group sizes,
+#                                             # in the order run: 1 3 8), one process each (H100: 59 and 90 s for
+#                                             # 1 and 3 Reacher 1D seeds; 8 seeds and Ant not timed yet)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
@@ -148,7 +149,7 @@ G)
   # One seed first, so a cut part still leaves each env's baseline beside its groups. The learning curve is off
   # (eval.every=0): it runs between units on one device, and what it costs is measured apart.
   for env in ${GROUP_ENVS:-reacher1d ant}; do
-    config=configs/reacher1d.yaml; counts="1 3 8"
+    config=configs/reacher1d.yaml; counts=${REACHER1D_SEEDS:-1 3 8}
     [ "$env" != reacher1d ] && config=configs/brax/$env.yaml && counts="1 3"
     for n in $counts; do
       [ "$(left)" -lt 60 ] && break 2
