@@ -21,8 +21,8 @@
 #   bash benchmarks/gpu_benchmarks.sh G OUT   # groups of seeds (issue 20): the whole paper-budget run, cold, with 1, 3
 #                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
 #                                             # reacher1d ant; REACHER1D_SEEDS for the Reacher 1D group sizes,
-#                                             # in the order run: 1 3 8), one process each (H100: 59 and 90 s for
-#                                             # 1 and 3 Reacher 1D seeds; 8 seeds and Ant not timed yet)
+#                                             # in the order run: 1 3 8), one process each (H200: 65, 81 and
+#                                             # 126 s for 1, 3 and 8 Reacher 1D seeds; Ant not timed yet)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
