@@ -22,7 +22,8 @@
 #                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
 #                                             # reacher1d ant; REACHER1D_SEEDS for the Reacher 1D group sizes,
 #                                             # in the order run: 1 3 8), one process each (H200: 65, 81 and
-#                                             # 126 s for 1, 3 and 8 Reacher 1D seeds; Ant not timed yet)
+#                                             # 126 s for 1, 3 and 8 Reacher 1D seeds; 88 and 150 s
+#                                             # for 1 and 3 of Ant)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
