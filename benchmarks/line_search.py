@@ -1,17 +1,18 @@
 """How long MJX's line searches run on the Brax suite, and whether capping them changes a trajectory (CPU is enough).
 
     python benchmarks/line_search.py [--envs halfcheetah hopper walker2d] [--drive pd random] [--cap 8]
-                                     [--episodes 8] [--steps 1000] [--out benchmarks/results]
+                                     [--iterations N] [--episodes 8] [--steps 1000] [--out benchmarks/results]
 
 Two drives, each from brax's own reset noise: `pd`, the PD position law (Kp 5) after targets sweeping 80 % of each
 joint's range at 0.5-1.5 Hz; `random`, uniformly random torques over the full control range, each held 16 steps (the
 walkers fall and strike the ground). For each env and drive:
   - every line search's length and whether it ended better than its start point, from MJX's solver loop
-    (`mujoco.mjx._src.solver._while_loop_scan`) wrapped with a host callback, the episodes stepped one at a time so
-    only the searches an episode needs are counted (under vmap, every one runs all `ls_iterations` steps);
-  - the episodes stepped batched with brax's settings and with `env_options.ls_iterations = CAP`: bitwise equal?
-    max |dq|, where each episode that differs first parts (step and size), and the seconds each takes
-    (compiled; one process, so the ratio holds on a shared machine).
+    (`mujoco.mjx._src.solver._while_loop_scan`) wrapped with a host callback, and the solver iterations each step
+    ran (its `while_loop`'s count), the episodes stepped one at a time so only what an episode needs is counted
+    (under vmap, every one runs all `ls_iterations` steps, and every episode as many iterations as the batch's most);
+  - the episodes stepped batched with brax's settings and with `env_options.ls_iterations = CAP` (and
+    `solver_iterations = N` with --iterations): bitwise equal? max |dq|, where each episode that differs first parts
+    (step and size), and the seconds each takes (compiled; one process, so the ratio holds on a shared machine).
 A search that does not improve leaves the solver's iterate as it was, so a cap above the longest improving search
 cannot change a trajectory. Writes OUT/line_search-<device>.json (docs/performance.md, section 2.4).
 """
@@ -70,7 +71,8 @@ def count_searches(env, drive: str, inputs) -> dict:
     from mujoco.mjx._src import solver
 
     seen: list[tuple[int, bool]] = []
-    plain = solver._while_loop_scan
+    iterations: list[int] = []
+    plain, plain_while = solver._while_loop_scan, jax.lax.while_loop
 
     def counted(cond_fun, body_fun, init_val, max_iter):
         out = plain(cond_fun, body_fun, init_val, max_iter)
@@ -79,24 +81,32 @@ def count_searches(env, drive: str, inputs) -> dict:
         jax.debug.callback(lambda n, i: seen.append((int(n), bool(i))), out.ls_iter, improved)
         return out
 
-    solver._while_loop_scan = counted
+    def counted_while(cond_fun, body_fun, init_val):
+        out = plain_while(cond_fun, body_fun, init_val)
+        if hasattr(out, "solver_niter"):  # the solver's loop; not written to Data, so read here
+            jax.debug.callback(lambda n: iterations.append(int(n)), out.solver_niter)
+        return out
+
+    solver._while_loop_scan, jax.lax.while_loop = counted, counted_while
     try:
         run = jax.jit(rollout(env, drive))
         for e in range(inputs.shape[0]):
             jax.block_until_ready(run(env.reset(jax.random.PRNGKey(e)), inputs[e]))
     finally:
-        solver._while_loop_scan = plain
-    lengths = collections.Counter(n for n, _ in seen)
+        solver._while_loop_scan, jax.lax.while_loop = plain, plain_while
+    lengths, used = collections.Counter(n for n, _ in seen), collections.Counter(iterations)
     return {"searches": len(seen), "by_length": {str(n): lengths[n] for n in sorted(lengths)},
+            "solver_iterations_by_step": {str(n): used[n] for n in sorted(used)},
             "longest_improving": max((n for n, i in seen if i), default=0),
             "longer_than_4_improving": sum(1 for n, i in seen if i and n > 4)}
 
 
-def capped_agreement(env, drive: str, inputs, cap: int) -> dict:
-    """The batched episodes with brax's solver settings (`env`) and with the line search capped at `cap`."""
-    capped = build_env(env.name, inputs.shape[1], options=EnvOptions(ls_iterations=cap))
+def capped_agreement(env, drive: str, inputs, cap: int, iterations: int | None = None) -> dict:
+    """The batched episodes with brax's solver settings (`env`) and with the line search capped at `cap` (and the
+    solver's iterations at `iterations`)."""
+    capped = build_env(env.name, inputs.shape[1], options=EnvOptions(ls_iterations=cap, solver_iterations=iterations))
     out = {}
-    for label, e in (("brax", env), (f"ls_{cap}", capped)):
+    for label, e in (("brax", env), (capped_label(cap, iterations), capped)):
         run = jax.jit(jax.vmap(rollout(e, drive)))
         starts = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), inputs.shape[0]))
         jax.block_until_ready(run(starts, inputs))  # compile
@@ -109,7 +119,11 @@ def capped_agreement(env, drive: str, inputs, cap: int) -> dict:
     parted = [{"episode": e, "step": int(np.argmax(apart[e] > 0)), "first_abs_dq": float(apart[e][apart[e] > 0][0]),
                "last_abs_dq": float(apart[e, -1])} for e in range(len(apart)) if apart[e].any()]
     return {"bitwise": bool(np.array_equal(q0, q1)), "max_abs_dq": float(apart.max()), "parted": parted,
-            "seconds_brax": round(s0, 3), f"seconds_ls_{cap}": round(s1, 3)}
+            "seconds_brax": round(s0, 3), f"seconds_{capped_label(cap, iterations)}": round(s1, 3)}
+
+
+def capped_label(cap: int, iterations: int | None) -> str:
+    return f"ls_{cap}" if iterations is None else f"ls_{cap}_iterations_{iterations}"
 
 
 def main() -> None:
@@ -117,12 +131,13 @@ def main() -> None:
     ap.add_argument("--envs", nargs="+", default=["halfcheetah", "hopper", "walker2d"])
     ap.add_argument("--drive", nargs="+", default=["pd", "random"], choices=["pd", "random"])
     ap.add_argument("--cap", type=int, default=8)
+    ap.add_argument("--iterations", type=int, help="also cap the solver's iterations (default: the model's)")
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     result = {"device": device_name(), "jax": jax.__version__, "episodes": args.episodes, "steps": args.steps,
-              "cap": args.cap, "runs": []}
+              "cap": args.cap, "iterations": args.iterations, "runs": []}
     for name in args.envs:
         env = build_env(name, args.steps)
         opt = env.mj_model.opt
@@ -130,12 +145,14 @@ def main() -> None:
             inputs = drive_inputs(env, drive, args.episodes, args.steps)
             row = {"env": name, "drive": drive, "solver_iterations": int(opt.iterations),
                    "ls_iterations": int(opt.ls_iterations), **count_searches(env, drive, inputs),
-                   **capped_agreement(env, drive, inputs, args.cap)}
+                   **capped_agreement(env, drive, inputs, args.cap, args.iterations)}
             result["runs"].append(row)
+            label = capped_label(args.cap, args.iterations)
             print(f"{name} {drive}: {row['searches']} searches, longest improving {row['longest_improving']}, "
-                  f"cap {args.cap} bitwise {row['bitwise']} (max |dq| {row['max_abs_dq']:.1e}), "
-                  f"{row['seconds_brax']} -> {row[f'seconds_ls_{args.cap}']} s", flush=True)
-            write_result(args.out, "line_search", result)
+                  f"solver iterations by step {row['solver_iterations_by_step']}, "
+                  f"{label} bitwise {row['bitwise']} (max |dq| {row['max_abs_dq']:.1e}), "
+                  f"{row['seconds_brax']} -> {row[f'seconds_{label}']} s", flush=True)
+            write_result(args.out, "line_search" if args.iterations is None else f"line_search-{label}", result)
 
 
 if __name__ == "__main__":
