@@ -14,7 +14,8 @@ walkers fall and strike the ground). For each env and drive:
     `solver_iterations = N` with --iterations): bitwise equal? max |dq|, where each episode that differs first parts
     (step and size), and the seconds each takes (compiled; one process, so the ratio holds on a shared machine).
 A search that does not improve leaves the solver's iterate as it was, so a cap above the longest improving search
-cannot change a trajectory. Writes OUT/line_search-<device>.json (docs/performance.md, section 2.4).
+cannot change a trajectory. Writes OUT/line_search-<device>.json for the default envs and cap, else
+OUT/line_search-<envs>-<settings>-<device>.json (docs/performance.md, section 2.4).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from evoctl.config import EnvOptions  # noqa: E402
 from evoctl.control import pd  # noqa: E402
 from evoctl.envs import build_env  # noqa: E402
 
+DEFAULT_ENVS = ["halfcheetah", "hopper", "walker2d"]
 HOLD = 16  # random torques change every high-level step's worth of low-level steps
 
 
@@ -126,9 +128,14 @@ def capped_label(cap: int, iterations: int | None) -> str:
     return f"ls_{cap}" if iterations is None else f"ls_{cap}_iterations_{iterations}"
 
 
+def result_stem(envs: list[str], label: str) -> str:
+    """line_search for the walkers at the default cap (the first study's file), else named by envs and settings."""
+    return "line_search" if envs == DEFAULT_ENVS and label == "ls_8" else f"line_search-{'-'.join(envs)}-{label}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--envs", nargs="+", default=["halfcheetah", "hopper", "walker2d"])
+    ap.add_argument("--envs", nargs="+", default=DEFAULT_ENVS)
     ap.add_argument("--drive", nargs="+", default=["pd", "random"], choices=["pd", "random"])
     ap.add_argument("--cap", type=int, default=8)
     ap.add_argument("--iterations", type=int, help="also cap the solver's iterations (default: the model's)")
@@ -152,7 +159,7 @@ def main() -> None:
                   f"solver iterations by step {row['solver_iterations_by_step']}, "
                   f"{label} bitwise {row['bitwise']} (max |dq| {row['max_abs_dq']:.1e}), "
                   f"{row['seconds_brax']} -> {row[f'seconds_{label}']} s", flush=True)
-            write_result(args.out, "line_search" if args.iterations is None else f"line_search-{label}", result)
+            write_result(args.out, result_stem(args.envs, label), result)
 
 
 if __name__ == "__main__":
