@@ -12,12 +12,14 @@
 #                                             # workers; the paper run on every GPU against one GPU, bit for bit
 #   bash benchmarks/gpu_benchmarks.sh S OUT   # suite_speed.py on every Brax env (SUITE_ENVS to choose), its programs
 #                                             # first compiled five envs at a time into a shared cache, then timed
-#                                             # one env at a time from that cache (about 1 + 0.5 min an env pair)
+#                                             # one env at a time from that cache (about 1 + 0.5 min an env pair;
+#                                             # HumanoidStandup 8 min alone: give it a part of its own)
 #   bash benchmarks/gpu_benchmarks.sh V OUT   # MJX solver options (SOLVER_SET, default env_options.ls_iterations=8;
 #                                             # several KEY=VALUE separated by spaces)
 #                                             # against brax's settings: ES generation and PPO update on the envs
 #                                             # with a 50-step line search (SUITE_ENVS, default halfcheetah hopper
-#                                             # walker2d)
+#                                             # walker2d). S and V: COMPILE_S for the seconds their compile pass may
+#                                             # take (default half the budget; HumanoidStandup's take about 480)
 #   bash benchmarks/gpu_benchmarks.sh G OUT   # groups of seeds (issue 20): the whole paper-budget run, cold, with 1, 3
 #                                             # and 8 seeds of Reacher 1D, then 1 and 3 of Ant (GROUP_ENVS to choose:
 #                                             # reacher1d ant; REACHER1D_SEEDS for the Reacher 1D group sizes,
@@ -38,6 +40,7 @@ mkdir -p "$out" "$runs"
 t0=$(date +%s)
 budget=${BUDGET_S:-560}  # seconds a part may take; set it lower where a part must end sooner
 left() { echo $(( budget - ($(date +%s) - t0) )); }
+compile_s=${COMPILE_S:-$(( budget / 2 ))}  # S and V: seconds their compile pass may take (HumanoidStandup: about 480)
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
 paper_es=(--config configs/reacher1d.yaml --set control.episode_steps=1000 --set es.pop_size=512 --set es.rollouts=16)
@@ -108,14 +111,18 @@ S)
   set -- $envs
   pairs=()
   while [ $# -gt 0 ]; do pairs+=("$1 ${2:-}"); shift; [ $# -gt 0 ] && shift; done
-  for i in "${!pairs[@]}"; do
-    [ "$i" -ge 5 ] && wait -n  # five at a time
-    # shellcheck disable=SC2086  # a pair of env names
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py \
-      --envs ${pairs[$i]} --out "$runs/suite-warm" --name warm > "$runs/suite-warm-$i.log" 2>&1 &
-  done
-  wait
-  echo "compiled after $(( $(date +%s) - t0 )) s"
+  # One pair gains nothing from it (the timed pass would compile the same programs in the same order), and its
+  # timeout could cut a slow compile (HumanoidStandup's take 8 minutes) that the timed pass then repeats.
+  if [ "${#pairs[@]}" -gt 1 ]; then
+    for i in "${!pairs[@]}"; do
+      [ "$i" -ge 5 ] && wait -n  # five at a time
+      # shellcheck disable=SC2086  # a pair of env names
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$compile_s" python3 benchmarks/suite_speed.py \
+        --envs ${pairs[$i]} --out "$runs/suite-warm" --name warm > "$runs/suite-warm-$i.log" 2>&1 &
+    done
+    wait
+    echo "compiled after $(( $(date +%s) - t0 )) s"
+  fi
   # shellcheck disable=SC2086
   timeout "$(left)" python3 benchmarks/suite_speed.py --envs $envs --out "$out" 2>&1 | tee "$out/suite_speed.out"
   ;;
@@ -131,9 +138,9 @@ V)
   tag=$(echo "$solver_set" | sed 's/env_options\.//g' | tr -c 'a-z0-9\n' '-')
   export JAX_COMPILATION_CACHE_DIR=$runs/suite-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   for env in $envs; do
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$compile_s" python3 benchmarks/suite_speed.py --envs "$env" \
       --parts es ppo --out "$runs/solver-warm" --name "warm-$env" > "$runs/solver-$env.log" 2>&1 &
-    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout $(( $(left) / 2 )) python3 benchmarks/suite_speed.py --envs "$env" \
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$compile_s" python3 benchmarks/suite_speed.py --envs "$env" \
       --parts es ppo "${variant[@]}" --out "$runs/solver-warm" --name "warm-$env-$tag" \
       > "$runs/solver-$env-$tag.log" 2>&1 &
   done
