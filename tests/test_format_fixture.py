@@ -59,8 +59,9 @@ def assert_expected_returns(result: dict) -> None:
     assert [f"{x:08x}" for x in want.view(np.uint32)] == EXPECTED["returns_float32_hex"]
     if jax.default_backend() != "cpu":
         pytest.skip("the fixture's returns are CPU float32 bits; no tolerance for another backend is measured")
-    # Bitwise: the returns were the same float32 bits in every fresh process they were measured in.
-    np.testing.assert_array_equal(got, want)
+    # Bitwise on the CPU they were measured on (the same bits in every fresh process there); another x86-64 host (an
+    # AMD EPYC, whose vector units make XLA pick other kernels) gave 3 of the 8 within 2.4e-7 (1.5e-7 relative).
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=0)
     assert result["alpha"] == EXPECTED["alpha"] and result["final_alpha"] == EXPECTED["final_alpha"]
 
 
