@@ -107,8 +107,8 @@ def capped_agreement(env, drive: str, inputs, cap: int, iterations: int | None =
     """The batched episodes with brax's solver settings (`env`) and with the line search capped at `cap` (and the
     solver's iterations at `iterations`)."""
     capped = build_env(env.name, inputs.shape[1], options=EnvOptions(ls_iterations=cap, solver_iterations=iterations))
-    out = {}
-    for label, e in (("brax", env), (capped_label(cap, iterations), capped)):
+    capped_name, out = capped_label(cap, iterations), {}
+    for label, e in (("brax", env), (capped_name, capped)):
         run = jax.jit(jax.vmap(rollout(e, drive)))
         starts = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), inputs.shape[0]))
         jax.block_until_ready(run(starts, inputs))  # compile
@@ -121,7 +121,7 @@ def capped_agreement(env, drive: str, inputs, cap: int, iterations: int | None =
     parted = [{"episode": e, "step": int(np.argmax(apart[e] > 0)), "first_abs_dq": float(apart[e][apart[e] > 0][0]),
                "last_abs_dq": float(apart[e, -1])} for e in range(len(apart)) if apart[e].any()]
     return {"bitwise": bool(np.array_equal(q0, q1)), "max_abs_dq": float(apart.max()), "parted": parted,
-            "seconds_brax": round(s0, 3), f"seconds_{capped_label(cap, iterations)}": round(s1, 3)}
+            "seconds_brax": round(s0, 3), f"seconds_{capped_name}": round(s1, 3)}
 
 
 def capped_label(cap: int, iterations: int | None) -> str:

@@ -60,7 +60,8 @@ def assert_expected_returns(result: dict) -> None:
     if jax.default_backend() != "cpu":
         pytest.skip("the fixture's returns are CPU float32 bits; no tolerance for another backend is measured")
     # Bitwise on the CPU they were measured on (the same bits in every fresh process there); another x86-64 host (an
-    # AMD EPYC, whose vector units make XLA pick other kernels) gave 3 of the 8 within 2.4e-7 (1.5e-7 relative).
+    # AMD EPYC) gave 3 of the 8 within 2.4e-7 (1.5e-7 relative), on one thread or two and with a fresh compile cache
+    # alike: the host's CPU, presumably through the kernels XLA picks for it (not established).
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=0)
     assert result["alpha"] == EXPECTED["alpha"] and result["final_alpha"] == EXPECTED["final_alpha"]
 
