@@ -179,8 +179,10 @@ def _training(args, body) -> int:
 
     def exit_now(signum):
         where = session["dir"] or "RUN_DIR"
-        print(f"evoctl: second {signal_name(signum)}: exiting at once; the newest checkpoint on disk is intact "
-              f"(continue with: evoctl resume {where})", file=sys.stderr, flush=True)
+        # One write, so a status line from the beat thread cannot split it (StatusLines writes whole lines too).
+        sys.stderr.write(f"evoctl: second {signal_name(signum)}: exiting at once; the newest checkpoint on disk is "
+                         f"intact (continue with: evoctl resume {where})\n")
+        sys.stderr.flush()
         locks.release()
         flush_and_exit(exit_status(signum))
 

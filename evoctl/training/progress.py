@@ -165,7 +165,9 @@ class StatusLines:
         return " | ".join(p for p in parts if p)
 
     def _print(self) -> None:
-        print(self.line(), file=self.stream, flush=True)
+        # One write, newline included: print()'s two writes let a signal handler's line land between them.
+        self.stream.write(self.line() + "\n")
+        self.stream.flush()
         self.printed = self.clock()
 
     def _beat(self) -> None:
