@@ -192,9 +192,8 @@ def test_a_diverging_seed_stops_the_group_naming_it(cfg, uninterrupted, tmp_path
     assert [m.list()[-1].name for m in run.seed_checkpoints] == ["ckpt-00000004.parquet"] * len(SEEDS)
 
 
-def test_ray_workers_give_a_groups_in_process_bits(tmp_path):
-    cfg = load_config(TINY, ["seeds=[3, 4]"])
-    reference = run_to_end(units_for(cfg))
+def test_ray_workers_give_a_groups_in_process_bits(cfg, uninterrupted, tmp_path):
+    _, reference = uninterrupted  # the in-process group: its programs, compiled once, are the workers' cache hits
     ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False)
     try:
         pool = ESWorkerPool(cfg, workers=2)
