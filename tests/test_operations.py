@@ -92,6 +92,25 @@ def test_status_lines_every_n_seconds_and_at_each_section_end():
     assert "return -2.000" in last and "fitness -7.000" in last and "best -2.000" in last
 
 
+def test_each_status_line_is_one_write():
+    """A line and its newline go out in one write: a signal handler's exit line (evoctl.cli) can then land only
+    between two status lines, never inside one (print() writes the newline apart)."""
+    class Writes(io.StringIO):
+        def __init__(self):
+            super().__init__()
+            self.calls = []
+
+        def write(self, text):
+            self.calls.append(text)
+            return super().write(text)
+
+    clock, out = Clock(), Writes()
+    lines = StatusLines(SCHEDULE, SCHEDULE.progress(0, PPO_PHASE, 0, 1.0), out, every=30.0, clock=clock)
+    simulate(lines, clock)
+    assert len(out.calls) > 3
+    assert all(text.endswith("\n") and text.count("\n") == 1 for text in out.calls), out.calls[:4]
+
+
 def test_status_lines_are_what_a_pipe_gets_and_a_terminal_gets_the_bar():
     class Terminal(io.StringIO):
         def isatty(self):
