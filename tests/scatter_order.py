@@ -42,6 +42,31 @@ class ScatterAdd:
 _UNKNOWN = object()
 
 
+class _Deferred:
+    """A value that constants determine, computed only if a scatter-add needs it: most of what MJX derives from the
+    model never reaches an index, and evaluating it op by op compiles hundreds of one-op programs."""
+
+    def __init__(self, eqn, ins):
+        self.eqn, self.ins, self.value = eqn, ins, None
+
+    def get(self, index):
+        if self.value is None:
+            eqn = self.eqn
+            out = eqn.primitive.bind(*[_force(x) for x in self.ins], **eqn.params)
+            self.value = out if eqn.primitive.multiple_results else [out]
+            self.ins = None
+        return self.value[index]
+
+
+class _Output:
+    def __init__(self, deferred, index):
+        self.deferred, self.index = deferred, index
+
+
+def _force(x):
+    return x.deferred.get(x.index) if isinstance(x, _Output) else x
+
+
 def _split(sub) -> tuple[core.Jaxpr, list]:
     return (sub.jaxpr, list(sub.consts)) if isinstance(sub, core.ClosedJaxpr) else (sub, [])
 
@@ -82,7 +107,7 @@ def _walk(jaxpr: core.Jaxpr, consts: list, values: list, out: list[ScatterAdd]) 
         ins = [read(v) for v in eqn.invars]
         known = all(x is not _UNKNOWN for x in ins)
         if eqn.primitive.name == "scatter-add":
-            operand, indices = ins[0], ins[1]
+            operand, indices = _force(ins[0]), _force(ins[1])
             rec = ScatterAdd(_where(eqn), str(eqn.invars[0].aval.dtype), indices is not _UNKNOWN)
             if rec.indices_known:
                 counts = _updates_per_element(eqn.invars[0].aval.shape, indices, eqn.invars[2].aval.shape, eqn.params)
@@ -108,8 +133,8 @@ def _walk(jaxpr: core.Jaxpr, consts: list, values: list, out: list[ScatterAdd]) 
                 jx, consts = _split(sub)
                 _walk(jx, consts, [_UNKNOWN] * len(jx.invars), out)
         elif known and not eqn.effects:
-            results = eqn.primitive.bind(*ins, **eqn.params)
-            results = results if eqn.primitive.multiple_results else [results]
+            deferred = _Deferred(eqn, ins)
+            results = [_Output(deferred, i) for i in range(len(eqn.outvars))]
         for var, val in zip(eqn.outvars, results):
             env[var] = val
     return [read(v) for v in jaxpr.outvars]
