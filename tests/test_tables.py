@@ -47,7 +47,7 @@ FIXTURE = [
     row("t3-hopper-pd_position", "pd_position", 1, [-2, -2, 0, 0], device="NVIDIA_H200",
         cells_at_once=4),  # pooled mean -1; trained beside 3 other cells (reproduce.py --jobs 4)
     row("t3-hopper-evocontrol-full_state", "evocontrol", 0, [0, 0, 1, 1], variant="full_state", alpha=0.125,
-        alpha_zero={"mean_return": -1.0, "returns": [-1, -1, -1, -1], "alpha": 0.0}),
+        alpha_zero={"mean_return": -1.0, "returns": [-2, -1, -1, 0], "alpha": 0.0}),
     row("t3-hopper-evocontrol-full_state", "evocontrol", 1, [1, 1, 1, 1], variant="full_state", alpha=0.125,
         alpha_zero={"mean_return": -1.0, "returns": [-1, -1, -1, -1], "alpha": 0.0}),  # pooled 0.75; at α = 0: -1
 ]
@@ -119,6 +119,24 @@ def test_the_bootstrap_is_deterministic_brackets_the_mean_and_resamples_seeds(js
     assert seed_bootstrap_ci([[-1.0] * 4, [-1.0] * 3]) == (-1.0, -1.0)
     with pytest.raises(ValueError):
         seed_bootstrap_ci([[1.0, 2.0]])
+
+
+def test_seeds_with_the_same_returns_count_as_one_evaluation():
+    """Random trains nothing and every seed is evaluated on eval.seed's episodes: three seeds, one set of returns.
+    Pooled, the copies would make 4 episodes 12 and narrow the CI by sqrt(3); they count once."""
+    once = [-4.0, -2.0, -3.0, -3.0]
+    rows = [row("t3-hopper-random", "random", s, once) for s in range(3)] + [
+        row("t3-hopper-pd_position", "pd_position", s, [-1.0, -2.0, 0.0, -1.0 + s]) for s in range(2)]
+    lines = lines_of(build_table("3", "paper", build_cells(rows)), "hopper")
+    rand = lines["Fixed Cont. - Random"].stats
+    assert (rand.seeds, rand.runs, rand.evaluations, rand.episodes) == (3, 3, 1, 4)
+    assert rand.mean == -3.0 and rand.ci95 == pytest.approx(Z95 * np.std(once, ddof=1) / 2)
+    assert rand.seed_ci is None
+    pd = lines["Fixed Cont. - PD Position"].stats  # two different evaluations: both pooled, both resampled
+    assert (pd.evaluations, pd.episodes) == (2, 8) and pd.seed_ci is not None
+    detail = next(ln for ln in render_blocks(rows)["paper-table3"].splitlines() if ln.startswith("| Fixed Cont. - Random |")
+                  and "(CPU)" in ln)
+    assert "— (1 evaluation: the seeds' returns are the same) | 3 | 4 |" in detail
 
 
 def test_table5_kd_rules_and_kp_free_rows():

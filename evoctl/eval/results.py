@@ -31,7 +31,7 @@ import numpy as np
 
 from evoctl.config import ENV_LABELS, VARIANT_LABELS
 from evoctl.eval import paper
-from evoctl.eval.stats import BOOTSTRAP_RESAMPLES, ci95, normalized_score, seed_bootstrap_ci
+from evoctl.eval.stats import BOOTSTRAP_RESAMPLES, ci95, distinct_evaluations, normalized_score, seed_bootstrap_ci
 from evoctl.eval.tables import KP_FREE, fmt, method_label
 
 PAPER_KD = "kdtuned"  # Table 5's tag for the paper's definition (tuned Kd at every Kp)
@@ -210,15 +210,17 @@ class Stats:
     episodes: int
     mean: float
     ci95: float
-    seed_ci: tuple[float, float] | None  # None with a single run
+    seed_ci: tuple[float, float] | None  # None with a single distinct evaluation
     wall: dict[str, tuple[float, int, int]]  # device -> (mean train_wall_s, seeds trained together, runs at once)
+    evaluations: int = 1  # distinct evaluations: runs whose returns are the same numbers count once
 
 
 def cell_stats(evaluation: list[tuple[Run, np.ndarray]]) -> Stats | None:
     if not evaluation:
         return None
     runs = [r for r, _ in evaluation]
-    pooled = np.concatenate([x for _, x in evaluation])
+    distinct = distinct_evaluations([np.asarray(x) for _, x in evaluation])
+    pooled = np.concatenate(distinct)
     wall: dict[str, tuple[float, int, int]] = {}
     for dev in sorted({r.device for r in runs}):
         on = [r for r in runs if r.device == dev]
@@ -227,8 +229,8 @@ def cell_stats(evaluation: list[tuple[Run, np.ndarray]]) -> Stats | None:
             wall[dev] = (float(np.mean(times)), max(r.seeds_together for r in on), max(r.cells_at_once for r in on))
     return Stats(seeds=len({r.seed for r in runs}), runs=len(runs), episodes=int(pooled.size),
                  mean=float(np.mean(pooled)), ci95=ci95(pooled),
-                 seed_ci=seed_bootstrap_ci([x for _, x in evaluation]) if len(runs) > 1 else None,
-                 wall=wall)
+                 seed_ci=seed_bootstrap_ci(distinct) if len(distinct) > 1 else None,
+                 wall=wall, evaluations=len(distinct))
 
 
 @dataclass(frozen=True)
@@ -425,8 +427,13 @@ def _r_text(s: Stats, ref: Reference) -> tuple[str, str]:
     if not ref.normalized:
         return "n/a", "n/a"
     pooled = f"{fmt(ref.score(s.mean))} ± {fmt(ref.scale(s.ci95))}"
-    seeds = _interval(ref.score(s.seed_ci[0]), ref.score(s.seed_ci[1]), 3) if s.seed_ci else "— (1 run)"
+    seeds = _interval(ref.score(s.seed_ci[0]), ref.score(s.seed_ci[1]), 3) if s.seed_ci else _one(s)
     return pooled, seeds
+
+
+def _one(s: Stats) -> str:
+    """The across-seed CI's cell where there is nothing to resample."""
+    return "— (1 run)" if s.runs == 1 else "— (1 evaluation: the seeds' returns are the same)"
 
 
 def _ref_text(t: Table, env: str) -> str:
@@ -469,7 +476,7 @@ def section_markdown(t: Table, s: Section, all_rows: bool) -> str:
         else:
             r_pooled, r_seeds = _r_text(st, ref)
             seeds = f"{st.seeds}" + (f" ({st.runs} runs)" if st.runs != st.seeds else "")
-            ret_seeds = _interval(*st.seed_ci, 4) if st.seed_ci else "— (1 run)"
+            ret_seeds = _interval(*st.seed_ci, 4) if st.seed_ci else _one(st)
             wall = "the same runs" if ln.zero else _wall(st)
             cols = [r_pooled, r_seeds, f"{fmt(st.mean, 4)} ± {fmt(st.ci95)}", ret_seeds, seeds, str(st.episodes),
                     wall]
@@ -548,8 +555,10 @@ EXPLANATION = (
     "training seed pooled (3 × 128 = 384 at the paper's protocol) and the normal 95 % CI of that mean. "
     f"95 % CI across seeds: a two-stage bootstrap ({BOOTSTRAP_RESAMPLES} resamples, fixed RNG seed) that resamples "
     "the training runs, then the episodes of each, percentile interval of the pooled mean; with one run it is not "
-    "defined. R: 0 = the Random row, 100 = the best non-EvoControl row of the table and environment (all K_p "
-    "columns of Table 5 together), computed from the pooled means; the paper prints 0.0 ± 0.0 for Random. "
+    "defined. Runs whose returns are the same numbers (Random, which trains nothing, on the same evaluation "
+    "episodes for every seed) count once in both. R: 0 = the Random row, 100 = the best non-EvoControl row of the "
+    "table and environment (all K_p columns of Table 5 together), computed from the pooled means; the paper "
+    "prints 0.0 ± 0.0 for Random. "
     "Train wall time: the mean of the runs' training time on each device (seeds trained together share one time). "
     "\"not run\": no row of that cell in the results."
 )

@@ -61,3 +61,14 @@ def seed_bootstrap_ci(returns_by_seed: Sequence, resamples: int = BOOTSTRAP_RESA
     tail = 100.0 * (1.0 - level) / 2.0
     lo, hi = np.percentile(means, [tail, 100.0 - tail])
     return float(lo), float(hi)
+
+
+def distinct_evaluations(returns: Sequence) -> list[np.ndarray]:
+    """The evaluations, each set of returns once. A method that trains nothing (random) returns the same numbers
+    for every seed, since every run is evaluated on the episodes of `eval.seed`: pooling the copies would count
+    128 episodes as 384 and narrow the CI by sqrt(3)."""
+    out: list[np.ndarray] = []
+    for x in map(np.asarray, returns):
+        if not any(x.shape == y.shape and np.array_equal(x, y) for y in out):
+            out.append(x)
+    return out

@@ -27,7 +27,7 @@ from evoctl.config import (ABLATION_LABELS, ENV_LABELS, METHOD_LABELS, METHODS, 
                            ablations)
 from evoctl.control.methods import METHOD_LAWS
 from evoctl.eval.cache import RunEval
-from evoctl.eval.stats import ci95, normalized_score
+from evoctl.eval.stats import ci95, distinct_evaluations, normalized_score
 
 # Baseline rows in the order of Tables 3-5, EvoControl's variants after them. The tables list Random right after
 # the PD laws, before the direct-torque methods, unlike config.METHODS.
@@ -141,7 +141,8 @@ class Group:
 
     @property
     def returns(self) -> np.ndarray:
-        return np.concatenate([r.returns for r in self.runs]) if self.runs else np.zeros((0,))
+        """Every run's returns pooled, a run whose returns repeat another's once (`distinct_evaluations`)."""
+        return np.concatenate(distinct_evaluations([r.returns for r in self.runs])) if self.runs else np.zeros((0,))
 
     @property
     def mean_return(self) -> float:
