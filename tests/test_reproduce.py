@@ -18,8 +18,9 @@ from evoctl.training.stop import Interrupted
 
 ROOT = Path(__file__).resolve().parents[1]
 CELL = "t3-reacher1d-evocontrol-full_state"
-# The seeds of tests/test_seeds.py's Ray group: the same config, so the same compiled programs (the test cache).
-SEEDS = [3, 4]
+# The seeds of tests/test_seeds.py's group: the same batch of seeds, so the same compiled training programs (the
+# test cache; its learning curve is a program apart).
+SEEDS = [0, 1, 2]
 ARGS = ["--budget", "tiny", "--table", "3", "--envs", "reacher1d", "--only", "evocontrol-full_state",
         "--seeds", *map(str, SEEDS)]
 
@@ -43,7 +44,7 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
                                                             "variant=full_state", f"seeds={SEEDS}"])
     asked = iter(range(1000))
     with pytest.raises(Interrupted):
-        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s3-4", cfg).train(
+        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s{'-'.join(map(str, SEEDS))}", cfg).train(
             should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
     capsys.readouterr()
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
@@ -54,14 +55,14 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
     assert len(status) >= 2 and all("env steps" in line and line.count(CELL) == 1 for line in status)
     cut = rows(tmp_path)
     assert [r["name"] for r in cut] == [f"{CELL}-s{s}" for s in SEEDS]
-    assert len({json.dumps(r["returns"]) for r in cut}) == 2  # two seeds, two different evaluations
+    assert len({json.dumps(r["returns"]) for r in cut}) == len(SEEDS)  # a different evaluation each seed
     for r in cut:
         assert len(r["returns"]) == len(r["alpha_zero"]["returns"]) == 8  # eval.episodes, and again at alpha = 0
-        assert r["resumed_after_s"] > 0 and r["seeds_together"] == 2 and r["cells_at_once"] == 1
+        assert r["resumed_after_s"] > 0 and r["seeds_together"] == len(SEEDS) and r["cells_at_once"] == 1
         # every unit of the run, the first attempt's 5 among them: K = 4 sections, 4 x 2 updates, 3 x 2 generations
         assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
-    assert capsys.readouterr().out.count("skip (measured)") == 2 and len(rows(tmp_path)) == 2
+    assert capsys.readouterr().out.count("skip (measured)") == len(SEEDS) == len(rows(tmp_path))
 
 
 def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path):
