@@ -99,8 +99,9 @@ def test_at_alpha_one_beta_nn_cannot_change_the_rollout(units, es_state):
 
 
 def test_pick_best_takes_the_best_member_and_center_the_centre():
-    best_ec = units_for(tiny("es.sections=2", "es.pick=best"))
-    center_ec = units_for(tiny("es.sections=2", "es.pick=center"))
+    best_ec = units_for(tiny("es.pick=best"))
+    center_ec = units_for(tiny("es.pick=center"))
+    final = {}
     for ec_, pick in ((best_ec, "best"), (center_ec, "center")):
         state = ec_.init()
         while int(state.phase) != DONE:
@@ -108,7 +109,8 @@ def test_pick_best_takes_the_best_member_and_center_the_centre():
             state, kind, _ = step(ec_, state)
         expected = before_end.section_best if pick == "best" else before_end.pgpe.center
         assert np.array_equal(np.asarray(state.beta_flat), np.asarray(expected))
-    assert not np.array_equal(np.asarray(run_to_end(best_ec).beta_flat), np.asarray(run_to_end(center_ec).beta_flat))
+        final[pick] = np.asarray(state.beta_flat)
+    assert not np.array_equal(final["best"], final["center"])
 
 
 def test_evolution_raises_mean_fitness():
