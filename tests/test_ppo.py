@@ -1,7 +1,8 @@
-"""Tests for evoctl.learn.ppo: truncation-aware GAE, learning on reacher1d, determinism, vmapped training.
+"""Tests for evoctl.learn.ppo: truncation-aware GAE, learning on reacher1d, determinism. (PPO vmapped over seeds, as
+a group of seeds trains it, is tests/test_seeds.py's.)
 
 Compilation dominates on CPU, so every test that runs PPO shares one config (fixed shapes) and one jitted
-`init` / `update`; only the vmapped `train` compiles on its own.
+`init` / `update`.
 """
 
 import os
@@ -196,29 +197,3 @@ def test_same_seed_is_bitwise_identical_and_seeds_differ(short_runs):
     assert not all(np.array_equal(x, y) for x, y in zip(_leaves(a.params), _leaves(b.params)))
     # The policy did move in two updates (else "identical" would be vacuous).
     assert not all(np.array_equal(x, y) for x, y in zip(_leaves(a.params), _leaves(a_init.params)))
-
-
-# 4. vmap over seeds -------------------------------------------------------------------------------------------
-
-
-def test_train_vmaps_over_seeds(setup, short_runs):
-    ppo, beta = setup["ppo"], setup["beta"]
-    def train(key, beta, num_updates):
-        """init, then `num_updates` updates in one lax.scan (PureJaxRL's make_train, vmapped over seeds below)."""
-        return jax.lax.scan(lambda s, _: ppo.update(s, beta), ppo.init(key), None, length=num_updates)
-
-    train = jax.jit(jax.vmap(train, in_axes=(0, None, None)), static_argnums=2)
-    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
-    state, metrics = train(keys, beta, 2)
-
-    assert state.update_step.tolist() == [2, 2]
-    for name, v in metrics.items():
-        assert v.shape == (2, 2), name
-        assert np.all(np.isfinite(np.asarray(v))), name
-    assert np.all(np.asarray(metrics["env_steps"]) == [[1024, 2048], [1024, 2048]])
-    lanes = [jax.tree_util.tree_map(lambda x, i=i: x[i], state.params) for i in range(2)]
-    assert not all(np.array_equal(x, y) for x, y in zip(_leaves(lanes[0]), _leaves(lanes[1])))
-    # Each lane is that seed's init + 2 updates (up to batched-vs-unbatched float rounding).
-    for lane, ref in zip(lanes, (short_runs[0], short_runs[2])):
-        for x, y in zip(_leaves(lane), _leaves(ref.params)):
-            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
