@@ -24,8 +24,8 @@ TINY = "configs/tiny.yaml"
 FIXTURE_RUNS = {
     "random-s0": ["method=random"],
     "pd_position-s0": ["method=pd_position", "ppo.total_steps=1024"],
-    "evocontrol-full_state-s0": ["method=evocontrol", "variant=full_state", "ppo.total_steps=1024", "es.sections=2",
-                                 "es.generations=1", "es.pop_size=4", "es.rollouts=1"],
+    # configs/tiny.yaml's own sizes: the programs other test files compile, so the test cache has them
+    "evocontrol-full_state-s0": ["method=evocontrol", "variant=full_state"],
 }
 
 
@@ -343,8 +343,8 @@ def test_learning_curve_counts_rho_steps(runs):
         cfg = tiny(*FIXTURE_RUNS[name])
         xs, ys = learning_curve(runs[name], cfg)
         per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
-        # 1024 rho steps in 256-step updates; the ES generation of evocontrol's section 1 is not counted
-        np.testing.assert_array_equal(xs, per_update * np.arange(1, 5))
+        # one point per PPO update (256 rho steps each); ES generations move no rho step
+        np.testing.assert_array_equal(xs, per_update * np.arange(1, cfg.ppo.total_steps // per_update + 1))
         assert np.all(np.isfinite(ys)) and np.all(ys < 0)  # reacher rewards are negative
 
 
