@@ -268,18 +268,18 @@ def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
     """GPU workers that compiled apart could autotune to other kernels, and so give other fitness bits: the pool
     starts one, and the others only once it is ready (they then load its executable from the shared cache). Here on
     fake GPUs (the workers run JAX on the CPU), the fitness is still the in-process one."""
-    with fake_gpu_node(cluster, num_cpus=3, num_gpus=3):
-        pool = ESWorkerPool(cfg, workers=3)
+    with fake_gpu_node(cluster, num_cpus=2, num_gpus=2):  # one first, one after: two workers show the order
+        pool = ESWorkerPool(cfg, workers=2)
         try:
             assert pool.plan.num_gpus == WORKER_GPUS and pool.one_compiles_first
             assert len(pool._workers) == 1, "one worker starts alone"
-            assert pool.wait_ready(3, READY_S) == 3
+            assert pool.wait_ready(2, READY_S) == 2
             first, *others = sorted(pool.worker_info(), key=lambda w: w["started_unix"])
-            assert all(w["started_unix"] >= first["ready_unix"] for w in others), (first, others)
+            assert others and all(w["started_unix"] >= first["ready_unix"] for w in others), (first, others)
             units = units_for(cfg)
             inputs = units.es_inputs(units.start_es(units.init()))
             assert np.array_equal(pool.evaluate(inputs), units.slice_fitness(inputs, 0, cfg.es.pop_size))
-            assert pool.metrics()["workers"] == 3
+            assert pool.metrics()["workers"] == 2
         finally:
             pool.close()
 
