@@ -24,20 +24,6 @@ use_compilation_cache()
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", jax.config.jax_compilation_cache_dir)
 
 
-# The slowest files first (measured with --durations=0 on 2 CPU cores). Under the README's `-n 2 --dist loadfile`
-# each file goes whole to the next free worker in collection order, so a slow file collected last (alphabetically,
-# test_service, test_seeds and test_suite_* are) leaves the other worker idle at the end: longest first evens them.
-SLOWEST_FIRST = ("test_service.py", "test_brax_suite.py", "test_seeds.py", "test_suite_rewards.py",
-                 "test_evocontrol.py", "test_report.py", "test_envs.py", "test_suite_training.py", "test_ppo.py",
-                 "test_suite_native.py", "test_cli.py", "test_gpu_determinism.py", "test_control.py",
-                 "test_checkpoint_format.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
-
-
 @pytest.fixture(scope="session")
 def reacher():
     from evoctl.envs import Reacher1D
