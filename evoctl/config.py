@@ -203,6 +203,14 @@ class ESConfig(PGPESearch):
     rollouts: int = Field(16, gt=0, description="episodes per member; fitness is their mean return")
     anneal: Literal["linear", "none"] = Field(
         "linear", description="alpha schedule: linear (alpha_k = 1 - k/K) or none (alpha = 0, the J.4 ablation)")
+    init_center: Literal["network", "zeros"] = Field(
+        "network", description="PGPE's first centre for beta_NN: flax's initialisers (a random network), or zeros "
+        "(EvoJAX's PGPE given no initial parameters: the centre's network outputs the middle of the actuator range). "
+        "beta_NN's PPO (low_level: ppo) always starts from flax's initialisers")
+    alpha_step: Literal["after_es", "before_es"] = Field(
+        "after_es", description="when alpha steps down under linear annealing: after a section's ES, so the next "
+        "section's PPO is the first to act with the new alpha; or between a section's PPO and its ES (Algorithm 2's "
+        "line 21 beta, built before line 22 steps alpha: the PPO keeps the blend the last ES evolved beta_NN at)")
     pick: Literal["best", "center"] = Field(
         "center", description="beta_NN after a section (Algorithm 2 line 19's best parameter set): the PGPE centre, as "
         "EvoJAX's best_params the paper used, or `best`, the best noisy member of the section's generations")

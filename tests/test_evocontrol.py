@@ -10,6 +10,7 @@ import pytest
 from evoctl.config import load_config
 from evoctl.control.lowlevel import VARIANTS
 from evoctl.learn import pgpe
+from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.schedule import DONE, ES_PHASE, Schedule, read_progress
 from evoctl.runtime.units import units_for
 from evoctl.training import InProcessExecutor, advance, run_to_end
@@ -48,6 +49,44 @@ def test_alpha_schedule():
     none = schedule("es.anneal=none")
     assert float(none.alpha(0)) == 0.0 and none.final_alpha == 0.0
     assert float(schedule("method=pd_position").alpha(0)) == 1.0
+
+
+def test_under_before_es_ppo_keeps_the_blend_the_last_es_evolved(es_state):
+    """`es.alpha_step: before_es` (line 21's beta, built before line 22 steps alpha): section k's PPO acts with
+    alpha_{k-1}, the blend section k-1's ES evolved beta_NN at, and its ES steps to alpha_k; the default steps alpha
+    at the section's start, so PPO meets each new alpha first. The ES phases and the final controller are the same."""
+    default = EvoControl.from_config(tiny())
+    before = EvoControl.from_config(tiny("es.alpha_step=before_es"))
+    K = before.schedule.sections
+    assert before.schedule.alphas == default.schedule.alphas and before.schedule.final_alpha == pytest.approx(1 / K)
+    # es_state: section 1's ES, at alpha_1. The PPO phase before it: alpha_1 by default, alpha_0 = 1 under before_es.
+    ppo_end = es_state.replace(phase=jnp.int32(0), step=jnp.int32(default.schedule.updates_per_section))
+    assert np.array_equal(default.start_es(ppo_end).alpha, es_state.alpha)
+    started = before.start_es(ppo_end.replace(alpha=jnp.float32(1.0)))
+    assert np.array_equal(started.alpha, es_state.alpha) and float(started.alpha) == pytest.approx(1 - 1 / K)
+    # Section 2's PPO: alpha_2 by default; under before_es alpha_1, to the bit.
+    assert float(default.end_section(es_state, True, False).alpha) == pytest.approx(1 - 2 / K)
+    assert np.array_equal(before.end_section(started, True, False).alpha, started.alpha)
+    # Section 0 (alpha = 1, no ES) hands section 1's PPO alpha = 1 under before_es.
+    at_start = before.init_rho()
+    assert float(before.end_section(at_start, False, False).alpha) == 1.0
+
+
+def test_init_center_zeros_starts_pgpe_at_zero_and_ppo_from_the_network():
+    """`es.init_center: zeros` (EvoJAX's PGPE without initial parameters): PGPE's centre and beta_NN start at 0, so
+    the centre's command is the middle of the actuator range; beta_NN's PPO (J.1) keeps flax's initialisers."""
+    zeros = EvoControl.from_config(tiny("es.init_center=zeros"))
+    state = zeros.init_rho()
+    assert not np.any(np.asarray(state.beta_flat)) and not np.any(np.asarray(state.pgpe.center))
+    beta, joints = zeros.bilevel.beta, zeros.bilevel.beta.joints
+    obs = jnp.ones(beta.input_size)
+    e = jnp.ones(joints.n)
+    middle = (np.asarray(joints.ctrl_low) + np.asarray(joints.ctrl_high)) / 2
+    assert np.allclose(beta.command(beta.unravel(state.beta_flat), obs, e, e), middle)
+    network = EvoControl.from_config(tiny()).init_rho()
+    assert np.any(np.asarray(network.beta_flat))
+    j1 = EvoControl.from_config(tiny("es.init_center=zeros", "low_level=ppo")).init_rho()
+    assert np.array_equal(np.asarray(j1.beta_flat), np.asarray(network.beta_flat))
 
 
 def test_state_machine_follows_the_schedule(units):

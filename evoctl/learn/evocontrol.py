@@ -105,6 +105,8 @@ class EvoControl:
         run_key = jax.random.PRNGKey(self.cfg.seed if seed is None else seed)
         if self.bilevel.beta is not None:
             flat = self.bilevel.beta.init_flat(jax.random.fold_in(run_key, 2))
+            if self.cfg.es.init_center == "zeros" and self.low is None:  # PPO's gradients need a random network
+                flat = jnp.zeros_like(flat)
         else:
             flat = jnp.zeros((0,), jnp.float32)
         phase = PPO_PHASE if self.schedule.updates_per_section > 0 else DONE
@@ -156,7 +158,10 @@ class EvoControl:
         return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
     def start_es(self, state: EvoState) -> EvoState:
-        return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32))
+        """The low level's phase begins, at the section's alpha_k (under `es.alpha_step: before_es` the PPO phase
+        before it kept alpha_{k-1})."""
+        return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32),
+                             alpha=self.schedule.alpha(state.section))
 
     def generation_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 3), state.section, state.step)
@@ -243,7 +248,7 @@ class EvoControl:
             section=state.section if done else nxt,
             phase=jnp.full((), DONE if done else PPO_PHASE, jnp.int32),
             step=jnp.zeros((), jnp.int32),
-            alpha=state.alpha if done else self.schedule.alpha(nxt),
+            alpha=state.alpha if done else self.schedule.next_alpha(state.section),
             beta_flat=flat,
             section_best=flat,
             section_best_fitness=jnp.full((), -jnp.inf, jnp.float32),

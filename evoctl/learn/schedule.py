@@ -44,6 +44,7 @@ class Schedule:
     steps_per_generation: int  # low-level env steps one ES generation simulates
     low_updates: int = 0  # per section: PPO updates of beta_NN (low_level: ppo; generations is 0 then)
     steps_per_low_update: int = 0  # low-level env steps one of those updates simulates
+    alpha_before_es: bool = False  # es.alpha_step: before_es (section k's PPO keeps alpha_{k-1})
 
     @classmethod
     def from_config(cls, cfg, G: int, episode_steps: int) -> "Schedule":
@@ -73,6 +74,7 @@ class Schedule:
             steps_per_generation=e.pop_size * e.rollouts * episode_steps,
             low_updates=max(low_total // (low_batch * max(trained, 1)), 1) if low_ppo else 0,
             steps_per_low_update=low_batch,
+            alpha_before_es=e.alpha_step == "before_es",
         )
 
     @property
@@ -96,6 +98,11 @@ class Schedule:
         if not self.linear_anneal:
             return jnp.zeros((), jnp.float32)
         return (1.0 - jnp.asarray(k, jnp.float32) / self.sections).astype(jnp.float32)
+
+    def next_alpha(self, k) -> jax.Array:
+        """alpha after section k, which section k + 1's PPO acts with: alpha_{k+1}, or under `es.alpha_step:
+        before_es` alpha_k (the blend section k's ES evolved beta_NN at; the next ES steps it to alpha_{k+1})."""
+        return self.alpha(k) if self.alpha_before_es else self.alpha(k + 1)
 
     @functools.cached_property
     def alphas(self) -> tuple[float, ...]:
