@@ -30,10 +30,13 @@
 #                                             # --table 3) on the committed jsonl, until the budget ends; the cells
 #                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
 #                                             # later part R, continues them)
+#   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
+#                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
+#                                             # before_es), one cell at a time
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
-part=${1:?A, A1, A2, A3, B, T, M, S, V, G or R}
+part=${1:?A, A1, A2, A3, B, T, M, S, V, G, R or E}
 out=${2:?output folder}
 runs=/tmp/evoctl-runs
 mkdir -p "$out" "$runs"
@@ -177,6 +180,12 @@ R)
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
   ;;
-*) echo "part: A, A1, A2, A3, B, T, M, S, V, G or R, got $part" >&2; exit 2 ;;
+E)
+  # shellcheck disable=SC2086  # BOUNDARY_ARGS is a list of arguments
+  timeout "$(left)" python3 benchmarks/section_boundary.py --budget paper --jobs 1 --runs-dir "$runs/boundary" \
+    --out "$out" \
+    ${BOUNDARY_ARGS:---envs ant --inits network --steps after_es before_es} 2>&1 | tee "$out/section_boundary.out"
+  ;;
+*) echo "part: A, A1, A2, A3, B, T, M, S, V, G, R or E, got $part" >&2; exit 2 ;;
 esac
 echo "part $part done after $(( $(date +%s) - t0 )) s"
