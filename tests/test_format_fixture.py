@@ -32,8 +32,10 @@ CKPT = FIXTURE / EXPECTED["checkpoint"]
 # Keys added since, each with a default that keeps what the fixture's run did: high_level ppo, budget rho_steps
 # (budget_pop_size unused), rho_es read only with high_level: pgpe, low_level pgpe (its low_ppo settings read only
 # with low_level: ppo, appendix J.1); eval.every and eval.curve_episodes are result-free (the learning curve);
-# env_options.tip_radius None scores the fingertip, as before.
+# env_options.tip_radius None scores the fingertip, as before; es.init_center network and es.alpha_step after_es are
+# how every run before them started beta_NN and stepped alpha.
 ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes",
+                                  "es.init_center", "es.alpha_step",
                                   "env_options.tip_radius", "env_options.jacobian", "env_options.solver_iterations",
                                   "env_options.ls_iterations"} | {
     f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",
