@@ -1,14 +1,15 @@
 """Algorithm 2 (EvoControl training) as pure functions over one explicit state, `EvoState`.
 
 One run is K sections (evoctl.learn.schedule). Section k:
-  1. PPO phase: `ppo_update` of rho, with beta = alpha_k * beta_PD + (1 - alpha_k) * beta_NN frozen.
+  1. PPO phase: `ppo_update` of rho, with beta = alpha_k * beta_PD + (1 - alpha_k) * beta_NN frozen (under
+     `es.alpha_step: before_es`, alpha_{k-1}: the blend the last ES evolved beta_NN at; `start_es` steps it).
   2. ES phase: PGPE generations of beta_NN with rho frozen and acting with its mode. `chunk_fitness` scores
      members: a member's fitness is its mean return over `rollouts` episodes (the same episode keys for every
      member of a generation: common random numbers), a pure function of (run key, section, generation, index),
      so any slice of the population can be scored anywhere with the same bits; `tell` updates PGPE from the
      whole generation's fitness.
   3. `end_section`: beta_NN takes the parameters `es.pick` names (`best`: the best member of this section's
-     generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to the next section's.
+     generations, Algorithm 2 line 19; `center`: the PGPE centre), and alpha moves to what the next PPO acts with.
 
 With `high_level: pgpe` (appendix J.8) the PPO phase is a high-level ES phase instead: `rho_es_inputs`,
 `rho_chunk_fitness` and `rho_tell` are the same three steps for a population of rho's actor (evoctl.learn.rho_pgpe),
