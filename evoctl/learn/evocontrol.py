@@ -159,10 +159,10 @@ class EvoControl:
         return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
     def start_es(self, state: EvoState) -> EvoState:
-        """The low level's phase begins, at the section's alpha_k (under `es.alpha_step: before_es` the PPO phase
-        before it kept alpha_{k-1})."""
-        return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32),
-                             alpha=self.schedule.alpha(state.section))
+        """The low level's phase begins, at the PPO phase's alpha, or under `es.alpha_step: before_es` at the
+        section's alpha_k (its PPO phase kept alpha_{k-1})."""
+        alpha = self.schedule.alpha(state.section) if self.schedule.alpha_before_es else state.alpha
+        return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32), alpha=alpha)
 
     def generation_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 3), state.section, state.step)
