@@ -25,9 +25,9 @@ import itertools
 import json
 import os
 import platform
+import queue
 import subprocess
 import sys
-import queue
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 

@@ -134,8 +134,8 @@ def test_seeds_with_the_same_returns_count_as_one_evaluation():
     assert rand.seed_ci is None
     pd = lines["Fixed Cont. - PD Position"].stats  # two different evaluations: both pooled, both resampled
     assert (pd.evaluations, pd.episodes) == (2, 8) and pd.seed_ci is not None
-    detail = next(ln for ln in render_blocks(rows)["paper-table3"].splitlines() if ln.startswith("| Fixed Cont. - Random |")
-                  and "(CPU)" in ln)
+    detail = next(ln for ln in render_blocks(rows)["paper-table3"].splitlines()
+                  if ln.startswith("| Fixed Cont. - Random |") and "(CPU)" in ln)
     assert "— (1 evaluation: the seeds' returns are the same) | 3 | 4 |" in detail
 
 

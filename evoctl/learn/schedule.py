@@ -5,8 +5,8 @@ Section k (0-based) is a PPO phase of `updates_per_section` updates, then the lo
 ES phase of `generations` generations or, under `low_level: ppo` (the J.1 ablation), `low_updates` PPO updates of
 beta_NN at 500 Hz; alpha_k = 1 - k / K (`es.anneal: linear`) or 0 (`none`, the J.4 ablation). At alpha = 1 the
 rollout cannot depend on beta_NN, so that phase's units are skipped (`evolves`). The PPO phase acts with alpha_k
-too, or under `es.alpha_step: before_es` with alpha_{k-1}, the blend the last ES evolved beta_NN at (`next_alpha`). The non-EvoControl methods have
-one PPO-only section (`random`: no update at all) and alpha = 1 (no network).
+too, or under `es.alpha_step: before_es` with alpha_{k-1}, the blend the last ES evolved beta_NN at (`next_alpha`).
+The non-EvoControl methods have one PPO-only section (`random`: no update at all) and alpha = 1 (no network).
 
 With `high_level: pgpe` (appendix J.8) a section's first phase is `rho_es.generations` PGPE generations of rho
 instead of PPO updates (`updates_per_section` counts either: the high-level phase's units), and every method,
