@@ -27,9 +27,9 @@
 #                                             # 126 s for 1, 3 and 8 Reacher 1D seeds; 88 and 150 s
 #                                             # for 1 and 3 of Ant)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
-#                                             # --table 3) on the committed jsonl, until the budget ends; the cells
-#                                             # cut off go to OUT/unfinished-runs.tar.gz (RUNS_IN=that file, in a
-#                                             # later part R, continues them)
+#                                             # --table 3) on the committed jsonl, until the budget ends; each cell
+#                                             # cut off goes to OUT/unfinished-<cell>.tar.gz (RUNS_IN=those files,
+#                                             # separated by spaces, in a later part R, continues them)
 #   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
 #                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
 #                                             # before_es), one cell at a time
@@ -174,11 +174,12 @@ R)
   cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
   tables=$runs/tables
   mkdir -p "$tables"
-  [ -n "${RUNS_IN:-}" ] && tar -xzf "$RUNS_IN" -C "$tables"
+  # shellcheck disable=SC2086  # RUNS_IN is a list of archives
+  for archive in ${RUNS_IN:-}; do tar -xzf "$archive" -C "$tables"; done
   # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
   timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
-  python3 benchmarks/pack_runs.py "$tables" "$out" "$out/unfinished-runs.tar.gz"
+  python3 benchmarks/pack_runs.py "$tables" "$out" "$out"
   ;;
 E)
   # shellcheck disable=SC2086  # BOUNDARY_ARGS is a list of arguments

@@ -1,11 +1,13 @@
 """The run directories of the cells reproduce.py has not finished, packed to go on elsewhere (another machine, a
-later time slot): one .tar.gz with each such cell's configs, metrics and, of each seed, the checkpoint of the newest
-unit every seed has (what `RunGroup.open` resumes from; the older ones stay behind).
+later time slot): one .tar.gz a cell, holding its configs, metrics and, of each seed, the checkpoint of the newest
+unit every seed has (what `RunGroup.open` resumes from; the older ones stay behind). A cell an archive keeps each
+file small where transfers limit a file's size: a large cell (HumanoidStandup's checkpoints are hundreds of MiB)
+then holds back itself alone, not every cell beside it.
 
-    python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT.tar.gz
+    python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT_DIR   # writes OUT_DIR/unfinished-<cell dir>.tar.gz
 
 A cell (RUNS_DIR/<cell>-s<seeds>/) is finished when each of its seeds has a row in one of RESULTS_DIR's
-reproduce-*.jsonl files. Unpack with `tar -xzf OUT.tar.gz -C RUNS_DIR` and run reproduce.py with that --runs-dir:
+reproduce-*.jsonl files. Unpack each with `tar -xzf ARCHIVE -C RUNS_DIR` and run reproduce.py with that --runs-dir:
 those cells continue where they stopped. Prints what it packed; writes no archive when every cell is finished.
 """
 
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", type=Path)
     ap.add_argument("results", type=Path)
-    ap.add_argument("archive", type=Path)
+    ap.add_argument("out", type=Path, help="folder for the archives, unfinished-<cell dir>.tar.gz")
     args = ap.parse_args(argv)
     if not args.runs.is_dir():
         print(f"pack_runs.py: {args.runs}: no such runs directory", file=sys.stderr)
@@ -65,12 +67,13 @@ def main(argv=None) -> int:
     if not cells:
         print("every cell is finished: nothing to pack")
         return 0
-    with tarfile.open(args.archive, "w:gz") as tar:
-        for cell_dir, seeds in cells:
+    args.out.mkdir(parents=True, exist_ok=True)
+    for cell_dir, seeds in cells:
+        archive = args.out / f"unfinished-{cell_dir.name}.tar.gz"
+        with tarfile.open(archive, "w:gz") as tar:
             for f in files_to_keep(cell_dir, seeds):
                 tar.add(f, arcname=str(f.relative_to(args.runs)))
-            print(f"packed: {cell_dir.name}")
-    print(f"wrote {args.archive} ({args.archive.stat().st_size / 2**20:.1f} MiB)")
+        print(f"packed: {cell_dir.name} in {archive} ({archive.stat().st_size / 2**20:.1f} MiB)")
     return 0
 
 

@@ -69,7 +69,8 @@ def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path
     pack = runpy.run_path(str(ROOT / "benchmarks" / "pack_runs.py"), run_name="pack_runs")["main"]
     runs, results = tmp_path / "runs", tmp_path / "results"
     for cell, counters in (("t3-ant-pd_position", {0: [4, 8], 1: [4, 8]}),  # finished: both rows below
-                           ("t3-ant-evocontrol-full_state", {0: [12, 16, 20], 1: [12, 16]})):  # cut off
+                           ("t3-ant-evocontrol-full_state", {0: [12, 16, 20], 1: [12, 16]}),  # cut off
+                           ("t3-ant-torque_hf", {0: [97], 1: [97]})):  # trained, cut off before its evaluations
         for seed, units in counters.items():
             ck = runs / f"{cell}-s0-1" / f"s{seed}" / "checkpoints"
             ck.mkdir(parents=True)
@@ -81,11 +82,14 @@ def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path
     (results / "reproduce-paper-X.jsonl").write_text(
         "".join(json.dumps({"name": n}) + "\n" for n in ("t3-ant-pd_position-s0", "t3-ant-pd_position-s1",
                                                           "t3-ant-evocontrol-full_state-s0")))
-    assert pack([str(runs), str(results), str(tmp_path / "out.tar.gz")]) == 0
-    with tarfile.open(tmp_path / "out.tar.gz") as tar:
-        names = sorted(tar.getnames())
+    assert pack([str(runs), str(results), str(tmp_path / "out")]) == 0
     cell = "t3-ant-evocontrol-full_state-s0-1"
+    # one archive a cell, and none for the finished one
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [f"unfinished-{cell}.tar.gz",
+                                                                    "unfinished-t3-ant-torque_hf-s0-1.tar.gz"]
+    with tarfile.open(tmp_path / "out" / f"unfinished-{cell}.tar.gz") as tar:
+        names = sorted(tar.getnames())
     # unit 16 is the newest both seeds have (seed 0's unit 20 alone cannot be resumed as a group)
     assert names == [f"{cell}/config.yaml", f"{cell}/s0/checkpoints/ckpt-00000016.parquet", f"{cell}/s0/metrics.parquet",
                      f"{cell}/s1/checkpoints/ckpt-00000016.parquet", f"{cell}/s1/metrics.parquet"]
-    assert pack([str(tmp_path / "nowhere"), str(results), str(tmp_path / "x.tar.gz")]) == 2
+    assert pack([str(tmp_path / "nowhere"), str(results), str(tmp_path / "x")]) == 2
