@@ -211,6 +211,10 @@ class ESConfig(PGPESearch):
         "after_es", description="when alpha steps down under linear annealing: after a section's ES, so the next "
         "section's PPO is the first to act with the new alpha; or between a section's PPO and its ES (Algorithm 2's "
         "line 21 beta, built before line 22 steps alpha: the PPO keeps the blend the last ES evolved beta_NN at)")
+    obs_norm: Literal["none", "first_es"] = Field(
+        "none", description="beta_NN's inputs as they are, or standardised (EvoJAX's ObsNormalizer: mean and variance, "
+        "clipped to +-5) by statistics taken once, from the PD law's episodes at the first ES phase's start, and kept "
+        "for the run (evocontrol under low_level: pgpe)")
     pick: Literal["best", "center"] = Field(
         "center", description="beta_NN after a section (Algorithm 2 line 19's best parameter set): the PGPE centre, as "
         "EvoJAX's best_params the paper used, or `best`, the best noisy member of the section's generations")
@@ -344,6 +348,9 @@ class Config(_Strict):
             raise ValueError("budget_pop_size: only used with budget: low_level_steps or sequential_steps")
         if self.high_level == "pgpe" and self.method == "random":
             raise ValueError("high_level: random has no rho to train")
+        if self.es.obs_norm != "none" and (self.method != "evocontrol" or self.low_level != "pgpe"):
+            raise ValueError("es.obs_norm: standardises the inputs of the beta_NN PGPE evolves (method: evocontrol, "
+                             "low_level: pgpe)")
         solver_keys = [k for k in SOLVER_OPTIONS if getattr(self.env_options, k) is not None]
         if self.env in REACHERS and solver_keys:
             raise ValueError(f"env_options.{solver_keys[0]}: only the Brax suite envs take solver options; "

@@ -7,8 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoctl.config import load_config
-from evoctl.control.lowlevel import VARIANTS
+from jax.flatten_util import ravel_pytree
+
+from evoctl.config import ConfigError, load_config
+from evoctl.control.bilevel import BetaParams
+from evoctl.control.lowlevel import VARIANTS, InputNorm
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
 from evoctl.learn.schedule import DONE, ES_PHASE, Schedule, read_progress
@@ -87,6 +90,48 @@ def test_init_center_zeros_starts_pgpe_at_zero_and_ppo_from_the_network():
     assert np.any(np.asarray(network.beta_flat))
     j1 = EvoControl.from_config(tiny("es.init_center=zeros", "low_level=ppo")).init_rho()
     assert np.array_equal(np.asarray(j1.beta_flat), np.asarray(network.beta_flat))
+
+
+def test_obs_norm_takes_the_pd_statistics_once_and_beta_nn_reads_standardised_inputs(es_state):
+    """`es.obs_norm: first_es`: the first ES phase that evolves beta_NN (alpha < 1) takes the mean and variance of
+    beta_NN's observation over its first generation's episodes under the PD law, once; beta_NN then reads
+    (obs - mean) / std, which for inputs inside the clip is the raw-input network with its first layer folded."""
+    ec = EvoControl.from_config(tiny("es.obs_norm=first_es"))
+    bl, G, steps = ec.bilevel, ec.bilevel.G, ec.bilevel.episode_steps
+    start_es = jax.jit(ec.start_es)
+    assert float(ec.init_rho().beta_norm.count) == 0
+    at_one = start_es(ec.init_rho())  # section 0: alpha = 1 evolves nothing, no statistics yet
+    assert float(at_one.beta_norm.count) == 0
+    before = es_state.replace(phase=jnp.zeros((), jnp.int32), beta_norm=InputNorm.empty(bl.beta.input_size))
+    norm = start_es(before).beta_norm
+    assert float(norm.count) == ec.cfg.es.rollouts * steps  # Reacher 1D never terminates: every step counts
+    # the last input is i/G, uniform over a window's G steps (96 steps: 6 whole windows of 16)
+    assert float(norm.mean[-1]) == pytest.approx((G - 1) / (2 * G), rel=1e-6)
+    assert float(norm.var[-1]) == pytest.approx((G * G - 1) / (12 * G * G), rel=1e-5)
+    again = start_es(es_state.replace(phase=jnp.zeros((), jnp.int32), beta_norm=norm, section=es_state.section + 1))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(again.beta_norm),
+                                                      jax.tree_util.tree_leaves(norm)))  # taken once, kept
+
+    # standardised inputs = the folded first layer on raw ones (a wide std keeps every input inside the clip)
+    mean = jnp.linspace(-0.3, 0.3, bl.beta.input_size)
+    wide = InputNorm(mean, jnp.full_like(mean, 400.0), jnp.ones(()))
+    params = bl.beta.unravel(es_state.beta_flat)
+    first = params["params"]["Dense_0"]
+    kernel = first["kernel"] / 20.0
+    folded = {"params": {**params["params"], "Dense_0": {"kernel": kernel, "bias": first["bias"] - mean @ kernel}}}
+    policy, rho_params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(es_state.ppo)
+    key = jax.random.PRNGKey(3)
+    ret = jax.jit(lambda b: bl.episode_return(key, policy, rho_params, b))
+    normed = ret(BetaParams(es_state.beta_flat, es_state.alpha, wide))
+    assert float(normed) == pytest.approx(float(ret(BetaParams(ravel_pytree(folded)[0], es_state.alpha))), rel=1e-4)
+    assert float(normed) != float(ret(BetaParams(es_state.beta_flat, es_state.alpha)))
+
+
+@pytest.mark.parametrize("overrides", [["method=pd_position"], ["low_level=ppo"]])
+def test_obs_norm_is_refused_where_pgpe_evolves_no_beta_nn(overrides):
+    with pytest.raises(ConfigError) as err:
+        tiny("es.obs_norm=first_es", *overrides)
+    assert str(err.value).startswith("es.obs_norm: ") and "\n" not in str(err.value)
 
 
 def test_state_machine_follows_the_schedule(units):

@@ -35,7 +35,7 @@ CKPT = FIXTURE / EXPECTED["checkpoint"]
 # env_options.tip_radius None scores the fingertip, as before; es.init_center network and es.alpha_step after_es are
 # how every run before them started beta_NN and stepped alpha.
 ADDED_SINCE_FIXTURE: set[str] = {"high_level", "budget", "budget_pop_size", "eval.every", "eval.curve_episodes",
-                                  "es.init_center", "es.alpha_step",
+                                  "es.init_center", "es.alpha_step", "es.obs_norm",
                                   "env_options.tip_radius", "env_options.jacobian", "env_options.solver_iterations",
                                   "env_options.ls_iterations"} | {
     f"rho_es.{k}" for k in ("generations", "pop_size", "rollouts", "center_lr", "std_lr", "init_std", "std_max_change",

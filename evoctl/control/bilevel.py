@@ -40,6 +40,7 @@ class BetaParams:
 
     flat: jax.Array  # (D,) float32 (what PGPE evolves), empty when there is no network
     alpha: jax.Array  # scalar float32
+    norm: lowlevel.InputNorm | None = None  # standardises beta_NN's observation (es.obs_norm); None: raw inputs
 
 
 @struct.dataclass
@@ -49,6 +50,7 @@ class BetaLayers:
 
     layers: object  # flax parameters (BetaNet.unravel), or an empty array when there is no network
     alpha: jax.Array
+    norm: lowlevel.InputNorm | None = None
 
 
 @struct.dataclass
@@ -92,7 +94,7 @@ class BiLevel:
         if isinstance(beta, BetaLayers):
             return beta
         layers = beta.flat if self.beta is None else self.beta.unravel(beta.flat)
-        return BetaLayers(layers, beta.alpha)
+        return BetaLayers(layers, beta.alpha, beta.norm)
 
     def begin_action(self, carry: Carry, action: jax.Array) -> tuple[Carry, jax.Array]:
         """A high-level action arrives: (carry with the PD law's memory of it, the decoded target)."""
@@ -141,15 +143,19 @@ class BiLevel:
 
         def low_level(c: Carry, i):
             q, qd, e, edot, u = self.pd_terms(c, target)
+            obs_nn = None
             if self.beta is not None:
                 obs_nn = self.nn_observation(c, target, e, q, qd, i)
-                u_nn = self.beta.command(beta.layers, obs_nn, e, edot)
+                net_in = obs_nn if beta.norm is None else beta.norm.apply(obs_nn)
+                u_nn = self.beta.command(beta.layers, net_in, e, edot)
                 u = lowlevel.blend(beta.alpha, u, u_nn, joints)
             nxt, reward = self.physics_step(c, target, u, hold)
             active = c.t < self.episode_steps
             # qpos: every coordinate (the goal's and an obstacle's slide joints too), for a replay of the episode
             trace = {"q": q, "qd": qd, "target": target, "u": u, "reward": reward, "active": active,
                      "qpos": c.env_state.pipeline_state.qpos} if record else None
+            if record and obs_nn is not None:
+                trace["nn_obs"] = obs_nn  # beta_NN's observation as the env gives it (before any standardising)
             return nxt, (reward, trace)
 
         carry, (rewards, trace) = jax.lax.scan(low_level, carry, jnp.arange(self.G), unroll=self.unroll)

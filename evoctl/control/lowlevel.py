@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from evoctl.control import pd
@@ -35,6 +36,35 @@ VARIANTS: dict[str, tuple[tuple[str, ...], str, str]] = {
     "delta_position": (("s", "a", "e", "q", "qd", "phase"), "torque", "delta"),
 }
 GAIN_FLOOR = 1e-4  # keeps learned gains strictly positive even where softplus underflows
+# EvoJAX's ObsNormalizer: a variance floor (a constant input is centred, not blown up) and standardised inputs
+# clipped to +-5.
+NORM_VAR_MIN, NORM_CLIP = 1e-6, 5.0
+
+
+@struct.dataclass
+class InputNorm:
+    """Statistics that standardise beta_NN's observation (`es.obs_norm`); `count` 0 until they are taken."""
+
+    mean: jax.Array  # (input_size,)
+    var: jax.Array  # (input_size,)
+    count: jax.Array  # float32: observations they were taken from
+
+    @classmethod
+    def empty(cls, size: int) -> "InputNorm":
+        zeros = jnp.zeros((size,), jnp.float32)
+        return cls(zeros, zeros, jnp.zeros((), jnp.float32))
+
+    @classmethod
+    def of(cls, obs: jax.Array, mask: jax.Array) -> "InputNorm":
+        """Mean and variance of the rows of `obs` (n, input_size) where `mask` (n,) is set."""
+        w = mask.astype(jnp.float32)
+        count = jnp.sum(w)
+        mean = jnp.sum(obs * w[:, None], axis=0) / count
+        var = jnp.sum(jnp.square(obs - mean) * w[:, None], axis=0) / count
+        return cls(mean, var, count)
+
+    def apply(self, obs: jax.Array) -> jax.Array:
+        return jnp.clip((obs - self.mean) / jnp.sqrt(jnp.maximum(self.var, NORM_VAR_MIN)), -NORM_CLIP, NORM_CLIP)
 
 
 def observation(variant: str, s, a, e, q, qd, phase) -> jax.Array:
@@ -133,4 +163,4 @@ def blend(alpha: jax.Array, u_pd: jax.Array, u_nn: jax.Array, joints: JointSpec)
     return jnp.clip(alpha * u_pd + (1.0 - alpha) * u_nn, joints.ctrl_low, joints.ctrl_high)
 
 
-__all__ = ["VARIANTS", "BetaNet", "blend", "observation", "observation_size", "pd"]
+__all__ = ["VARIANTS", "BetaNet", "InputNorm", "blend", "observation", "observation_size", "pd"]

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from evoctl.control.bilevel import BetaParams, BiLevel, HighLevelEnv
+from evoctl.control.lowlevel import InputNorm
 from evoctl.control.methods import build_bilevel
 from evoctl.learn import pgpe, ppo, rho_pgpe
 from evoctl.learn.low_ppo import LowLevelPPO
@@ -59,6 +60,7 @@ class EvoState:
     run_key: jax.Array  # uint32[2]
     rho_pgpe: pgpe.PGPEState | None = None  # rho's PGPE (high_level: pgpe); None (no leaves) with PPO
     low_ppo: ppo.PPOState | None = None  # beta_NN's PPO (low_level: ppo); None (no leaves) under PGPE
+    beta_norm: InputNorm | None = None  # beta_NN's input statistics (es.obs_norm); None (no leaves) without
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,6 +129,7 @@ class EvoControl:
             pgpe=pgpe.init(flat, self.pgpe_cfg),
             run_key=run_key,
             rho_pgpe=rho_state,
+            beta_norm=InputNorm.empty(self.bilevel.beta.input_size) if self.cfg.es.obs_norm != "none" else None,
         )
 
     def add_low_level(self, state: EvoState) -> EvoState:
@@ -144,7 +147,7 @@ class EvoControl:
     def ppo_update(self, state: EvoState, starts: tuple):
         """One PPO update of rho with beta frozen: (state, metrics)."""
         starts = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state.ppo.env_state.carry), starts)
-        new_ppo, metrics = self.ppo.update(state.ppo, BetaParams(state.beta_flat, state.alpha), starts)
+        new_ppo, metrics = self.ppo.update(state.ppo, self.beta(state), starts)
         return state.replace(ppo=new_ppo, step=state.step + 1), metrics
 
     def _frozen_rho(self, rho: ppo.PPOState, alpha: jax.Array):
@@ -158,11 +161,33 @@ class EvoControl:
         new_low, metrics = self.low.update(state.low_ppo, self._frozen_rho(state.ppo, state.alpha))
         return state.replace(low_ppo=new_low, step=state.step + 1), metrics
 
+    def beta(self, state: EvoState, alpha: jax.Array | None = None) -> BetaParams:
+        """The low-level controller of `state`: its beta_NN, blended by its alpha (or `alpha`)."""
+        return BetaParams(state.beta_flat, state.alpha if alpha is None else alpha, state.beta_norm)
+
     def start_es(self, state: EvoState) -> EvoState:
         """The low level's phase begins, at the PPO phase's alpha, or under `es.alpha_step: before_es` at the
-        section's alpha_k (its PPO phase kept alpha_{k-1})."""
+        section's alpha_k (its PPO phase kept alpha_{k-1}). Under `es.obs_norm: first_es` the first phase that
+        evolves beta_NN first takes the statistics of its inputs (`input_statistics`)."""
         alpha = self.schedule.alpha(state.section) if self.schedule.alpha_before_es else state.alpha
-        return state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32), alpha=alpha)
+        state = state.replace(phase=jnp.full((), ES_PHASE, jnp.int32), step=jnp.zeros((), jnp.int32), alpha=alpha)
+        if state.beta_norm is not None:
+            take = (state.beta_norm.count == 0) & (alpha < 1)  # at alpha = 1 the phase evolves nothing
+            norm = jax.lax.cond(take, lambda: self.input_statistics(state), lambda: state.beta_norm)
+            state = state.replace(beta_norm=norm)
+        return state
+
+    def input_statistics(self, state: EvoState) -> InputNorm:
+        """Mean and variance of beta_NN's observation over the steps of the phase's first generation's episodes,
+        under rho's mode and the PD law alone (alpha = 1): the states the controller visits before beta_NN acts,
+        independent of beta_NN's parameters (EvoJAX updates its statistics every generation, which changes the
+        function every parameter vector computes; these stay fixed for the run)."""
+        bl, policy = self.bilevel, self.ppo.policy(deterministic=True)
+        pd_only = BetaParams(state.beta_flat, jnp.ones((), jnp.float32))
+        trace = jax.vmap(lambda k: bl.episode_trace(k, policy, self.ppo.policy_params(state.ppo), pd_only))(
+            self.episode_keys(self.generation_key(state)))
+        obs = trace["nn_obs"]
+        return InputNorm.of(obs.reshape(-1, obs.shape[-1]), trace["active"].reshape(-1))
 
     def generation_key(self, state: EvoState) -> jax.Array:
         return pgpe.generation_key(jax.random.fold_in(state.run_key, 3), state.section, state.step)
@@ -178,14 +203,15 @@ class EvoControl:
             "gen_key": self.generation_key(state),
             "rho_params": self.ppo.policy_params(state.ppo),
             "alpha": state.alpha,
+            "beta_norm": state.beta_norm,
         }
 
-    def chunk_fitness(self, center, std, gen_key, indices, rho_params, alpha) -> jax.Array:
+    def chunk_fitness(self, center, std, gen_key, indices, rho_params, alpha, beta_norm=None) -> jax.Array:
         """Fitness of members `indices`: a vmap over members of a vmap over episodes of one whole-episode scan."""
         bl, policy = self.bilevel, self.ppo.policy(deterministic=True)
 
         def member_fitness(flat, episode_keys):
-            beta = BetaParams(flat, alpha)
+            beta = BetaParams(flat, alpha, beta_norm)
             returns = jax.vmap(lambda k: bl.episode_return(k, policy, rho_params, beta))(episode_keys)
             return jnp.mean(returns)
 
@@ -222,12 +248,15 @@ class EvoControl:
             "rho_params": self.ppo.policy_params(state.ppo),
             "beta_flat": state.beta_flat,
             "alpha": state.alpha,
+            "beta_norm": state.beta_norm,
         }
 
-    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha) -> jax.Array:
+    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha,
+                          beta_norm=None) -> jax.Array:
         keys = jax.random.split(jax.random.fold_in(gen_key, _EPISODE_SALT), self.cfg.rho_es.rollouts)
         return rho_pgpe.chunk_fitness(self.bilevel, self.ppo.policy(deterministic=True), self.rho_pgpe_cfg, center,
-                                      std, gen_key, indices, rho_params, BetaParams(beta_flat, alpha), keys)
+                                      std, gen_key, indices, rho_params, BetaParams(beta_flat, alpha, beta_norm),
+                                      keys)
 
     def rho_tell(self, state: EvoState, fitness: jax.Array):
         """PGPE's update of rho from the generation's fitness (pop_size,); rho then acts with the new centre."""
@@ -275,8 +304,8 @@ class EvoControl:
         (`section`: the last section's, which beta_NN was evolved at) or, for EvoControl, by 0 (`zero`: Algorithm 2's
         final alpha <- 1 - K/K, beta_NN alone)."""
         if final_alpha == "zero" and self.schedule.evocontrol:
-            return BetaParams(state.beta_flat, jnp.zeros_like(state.alpha))
-        return BetaParams(state.beta_flat, state.alpha)
+            return self.beta(state, jnp.zeros_like(state.alpha))
+        return self.beta(state)
 
 
 def evaluation_keys(seed: int, episodes: int) -> jax.Array:

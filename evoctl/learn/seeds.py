@@ -45,10 +45,10 @@ class SeedBatch:
     def es_inputs(self, state: EvoState) -> dict:
         return jax.vmap(self.ec.es_inputs)(state)
 
-    def chunk_fitness(self, center, std, gen_key, indices, rho_params, alpha) -> jax.Array:
+    def chunk_fitness(self, center, std, gen_key, indices, rho_params, alpha, beta_norm=None) -> jax.Array:
         """(seeds, len(indices)): the same member indices of every seed's own generation."""
-        return jax.vmap(self.ec.chunk_fitness, in_axes=(0, 0, 0, None, 0, 0))(center, std, gen_key, indices,
-                                                                               rho_params, alpha)
+        return jax.vmap(self.ec.chunk_fitness, in_axes=(0, 0, 0, None, 0, 0, 0))(center, std, gen_key, indices,
+                                                                                  rho_params, alpha, beta_norm)
 
     def tell(self, state: EvoState, fitness: jax.Array):
         return jax.vmap(self.ec.tell)(state, fitness)
@@ -56,10 +56,11 @@ class SeedBatch:
     def rho_es_inputs(self, state: EvoState) -> dict:
         return jax.vmap(self.ec.rho_es_inputs)(state)
 
-    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha) -> jax.Array:
+    def rho_chunk_fitness(self, center, std, gen_key, indices, rho_params, beta_flat, alpha,
+                          beta_norm=None) -> jax.Array:
         """(seeds, len(indices)), as `chunk_fitness`."""
-        return jax.vmap(self.ec.rho_chunk_fitness, in_axes=(0, 0, 0, None, 0, 0, 0))(center, std, gen_key, indices,
-                                                                                     rho_params, beta_flat, alpha)
+        return jax.vmap(self.ec.rho_chunk_fitness, in_axes=(0, 0, 0, None, 0, 0, 0, 0))(
+            center, std, gen_key, indices, rho_params, beta_flat, alpha, beta_norm)
 
     def rho_tell(self, state: EvoState, fitness: jax.Array):
         return jax.vmap(self.ec.rho_tell)(state, fitness)

@@ -32,7 +32,7 @@ from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Chained, Compos
 
 BETA, RHO = "beta", "rho"  # the populations: beta_NN's (EvoControl's ES phase), rho's (high_level: pgpe)
 # A chunk unit's arguments after the member indices, by population (`es_inputs` keys).
-_CHUNK_ARGS = {BETA: ("rho_params", "alpha"), RHO: ("rho_params", "beta_flat", "alpha")}
+_CHUNK_ARGS = {BETA: ("rho_params", "alpha", "beta_norm"), RHO: ("rho_params", "beta_flat", "alpha", "beta_norm")}
 
 
 def population_size(cfg, population: str = BETA) -> tuple[int, int]:
