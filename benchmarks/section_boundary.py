@@ -9,7 +9,8 @@ scores far lower once alpha has stepped down (benchmarks/results/README.md). Two
                   ES evolved beta_NN at, and its ES steps alpha: line 21's beta, built before line 22 steps alpha)
 
 and, for comparison, `--anneals none` (es.anneal: none, the J.4 ablation: alpha = 0 throughout, so no boundary
-at all; alpha_step does not apply and only after_es runs).
+at all; alpha_step does not apply and only after_es runs) and `--obs-norms first_es` (es.obs_norm: beta_NN's
+inputs standardised).
 
 This script trains EvoControl (Full State) under each combination on each env (`--seeds`, default 0; the code path of
 `reproduce.py`'s cells, one `evoctl train --in-process` process each, pinned to a core), evaluates it on the
@@ -43,20 +44,23 @@ from evoctl.io.metrics import read_curve, read_metrics  # noqa: E402
 INITS = ("network", "zeros")
 STEPS = ("after_es", "before_es")
 ANNEALS = ("linear", "none")
+OBS_NORMS = ("none", "first_es")
 
 
-def overrides(env: str, init: str, step: str, budget: str, seed: int, anneal: str = "linear") -> list[str]:
+def overrides(env: str, init: str, step: str, budget: str, seed: int, anneal: str = "linear",
+              obs_norm: str = "none") -> list[str]:
     return [f"env={env}", "method=evocontrol", "variant=full_state", f"seed={seed}", *BUDGETS[budget],
-            f"es.init_center={init}", f"es.alpha_step={step}", f"es.anneal={anneal}"]
+            f"es.init_center={init}", f"es.alpha_step={step}", f"es.anneal={anneal}", f"es.obs_norm={obs_norm}"]
 
 
-def train_and_evaluate(env: str, init: str, step: str, seed: int, anneal: str, budget: str, runs_dir: Path,
-                       core: int, jobs: int) -> dict:
+def train_and_evaluate(env: str, init: str, step: str, seed: int, anneal: str, obs_norm: str, budget: str,
+                       runs_dir: Path, core: int, jobs: int) -> dict:
     """One cell: trained (unless its run directory holds a finished run), then evaluated at both final alphas."""
-    name = f"{env}-{init}-{step}" + (f"-anneal_{anneal}" if anneal != "linear" else "") + (f"-s{seed}" if seed else "")
+    name = (f"{env}-{init}-{step}" + (f"-anneal_{anneal}" if anneal != "linear" else "")
+            + (f"-obs_norm_{obs_norm}" if obs_norm != "none" else "") + (f"-s{seed}" if seed else ""))
     run_dir = runs_dir / name
     pin = ["taskset", "-c", str(core)] if jobs > 1 and hasattr(os, "sched_setaffinity") else []  # a core a cell
-    settings = overrides(env, init, step, budget, seed, anneal)
+    settings = overrides(env, init, step, budget, seed, anneal, obs_norm)
     config = run_dir.with_suffix(".yaml")
     top = [o.split("=", 1) for o in settings if "." not in o.split("=", 1)[0]]  # env, method, variant, seed
     config.write_text("".join(f"{k}: {v}\n" for k, v in top))
@@ -68,7 +72,8 @@ def train_and_evaluate(env: str, init: str, step: str, seed: int, anneal: str, b
         out = subprocess.run([*pin, sys.executable, "-m", "evoctl", "eval", str(run_dir), "--json", "--final-alpha",
                               final_alpha], check=True, capture_output=True, text=True).stdout
         evaluations[final_alpha] = json.loads(out.strip().splitlines()[-1])
-    return {"env": env, "init_center": init, "alpha_step": step, "anneal": anneal, "budget": budget, "seed": seed,
+    return {"env": env, "init_center": init, "alpha_step": step, "anneal": anneal, "obs_norm": obs_norm,
+            "budget": budget, "seed": seed,
             "training_loop_s": (loop_summary(run_dir) or {}).get("loop_s"), "run_dir": str(run_dir),
             "evaluation": {a: {k: e[k] for k in ("mean_return", "ci95", "alpha")} for a, e in evaluations.items()},
             **boundaries(run_dir)}
@@ -101,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--anneals", nargs="+", choices=ANNEALS, default=["linear"],
                     help="es.anneal: linear (EvoControl), none (J.4: alpha = 0 throughout, after_es only)")
+    ap.add_argument("--obs-norms", nargs="+", choices=OBS_NORMS, default=["none"], help="es.obs_norm")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="cells at once, a core each")
     args = ap.parse_args(argv)
     args.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -118,23 +124,24 @@ def main(argv=None) -> int:
         finally:
             cores.put(core)
 
-    cells = [(env, init, step, seed, anneal)
-             for env, init, step, seed, anneal in itertools.product(args.envs, args.inits, args.steps, args.seeds,
-                                                                    args.anneals)
+    cells = [(env, init, step, seed, anneal, norm)
+             for env, init, step, seed, anneal, norm in itertools.product(args.envs, args.inits, args.steps, args.seeds,
+                                                                          args.anneals, args.obs_norms)
              if anneal == "linear" or step == "after_es"]  # without annealing alpha never steps
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(cell, cells))
     # Cells of other envs or settings already in --out stay; a cell measured again replaces its old row.
-    cell_of = lambda r: (r["env"], r["init_center"], r["alpha_step"], r.get("anneal", "linear"), r["budget"],
-                         r["seed"])
+    cell_of = lambda r: (r["env"], r["init_center"], r["alpha_step"], r.get("anneal", "linear"),
+                         r.get("obs_norm", "none"), r["budget"], r["seed"])
     earlier = json.loads(args.out.read_text())["cells"] if args.out.exists() else []
     kept = [r for r in earlier if cell_of(r) not in {cell_of(n) for n in rows}]
-    result = {"what": "EvoControl (Full State) under es.init_center x es.alpha_step (x es.anneal)", "device": device,
-              "machine": platform.machine(), "cells": kept + rows}
+    result = {"what": "EvoControl (Full State) under es.init_center x es.alpha_step (x es.anneal, es.obs_norm)",
+              "device": device, "machine": platform.machine(), "cells": kept + rows}
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     for r in rows:
         e = r["evaluation"]
-        print(f"{r['env']:>26} {r['init_center']:>8} {r['alpha_step']:>9} {r['anneal']:>6} s{r['seed']}: "
+        print(f"{r['env']:>26} {r['init_center']:>8} {r['alpha_step']:>9} {r['anneal']:>6} {r['obs_norm']:>8} "
+              f"s{r['seed']}: "
               f"{e['section']['mean_return']:9.1f} +- {e['section']['ci95']:6.1f} (alpha {e['section']['alpha']}), "
               f"alpha 0: {e['zero']['mean_return']:9.1f}")
     return 0
