@@ -32,7 +32,8 @@
 #                                             # separated by spaces, in a later part R, continues them)
 #   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
 #                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
-#                                             # before_es), one cell at a time
+#                                             # before_es --obs-norms none first_es), one cell at a time, each
+#                                             # written to OUT as it ends
 # Run from the repository root with evoctl importable (installed, or PYTHONPATH=$PWD). Files go to OUT (at most
 # 8 per part), run directories to /tmp/evoctl-runs.
 set -o pipefail
@@ -185,7 +186,8 @@ E)
   # shellcheck disable=SC2086  # BOUNDARY_ARGS is a list of arguments
   timeout "$(left)" python3 benchmarks/section_boundary.py --budget paper --jobs 1 --runs-dir "$runs/boundary" \
     --out "$out" \
-    ${BOUNDARY_ARGS:---envs ant --inits network --steps after_es before_es} 2>&1 | tee "$out/section_boundary.out"
+    ${BOUNDARY_ARGS:---envs ant --inits network --steps after_es before_es --obs-norms none first_es} 2>&1 \
+    | tee "$out/section_boundary.out"
   ;;
 *) echo "part: A, A1, A2, A3, B, T, M, S, V, G, R or E, got $part" >&2; exit 2 ;;
 esac

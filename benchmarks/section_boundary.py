@@ -32,7 +32,7 @@ import platform
 import queue
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -128,22 +128,22 @@ def main(argv=None) -> int:
              for env, init, step, seed, anneal, norm in itertools.product(args.envs, args.inits, args.steps, args.seeds,
                                                                           args.anneals, args.obs_norms)
              if anneal == "linear" or step == "after_es"]  # without annealing alpha never steps
-    with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(cell, cells))
-    # Cells of other envs or settings already in --out stay; a cell measured again replaces its old row.
+    # Cells of other envs or settings already in --out stay; a cell measured again replaces its old row. The file is
+    # written as each cell ends, so a run cut off keeps the cells it finished.
     cell_of = lambda r: (r["env"], r["init_center"], r["alpha_step"], r.get("anneal", "linear"),
                          r.get("obs_norm", "none"), r["budget"], r["seed"])
-    earlier = json.loads(args.out.read_text())["cells"] if args.out.exists() else []
-    kept = [r for r in earlier if cell_of(r) not in {cell_of(n) for n in rows}]
-    result = {"what": "EvoControl (Full State) under es.init_center x es.alpha_step (x es.anneal, es.obs_norm)",
-              "device": device, "machine": platform.machine(), "cells": kept + rows}
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
-    for r in rows:
-        e = r["evaluation"]
-        print(f"{r['env']:>26} {r['init_center']:>8} {r['alpha_step']:>9} {r['anneal']:>6} {r['obs_norm']:>8} "
-              f"s{r['seed']}: "
-              f"{e['section']['mean_return']:9.1f} +- {e['section']['ci95']:6.1f} (alpha {e['section']['alpha']}), "
-              f"alpha 0: {e['zero']['mean_return']:9.1f}")
+    rows = json.loads(args.out.read_text())["cells"] if args.out.exists() else []
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for done in as_completed([pool.submit(cell, c) for c in cells]):
+            r = done.result()
+            rows = [old for old in rows if cell_of(old) != cell_of(r)] + [r]
+            result = {"what": "EvoControl (Full State) under es.init_center x es.alpha_step (x es.anneal, es.obs_norm)",
+                      "device": device, "machine": platform.machine(), "cells": rows}
+            args.out.write_text(json.dumps(result, indent=1) + "\n")
+            e = r["evaluation"]
+            print(f"{r['env']:>26} {r['init_center']:>8} {r['alpha_step']:>9} {r['anneal']:>6} {r['obs_norm']:>8} "
+                  f"s{r['seed']}: {e['section']['mean_return']:9.1f} +- {e['section']['ci95']:6.1f} "
+                  f"(alpha {e['section']['alpha']}), alpha 0: {e['zero']['mean_return']:9.1f}", flush=True)
     return 0
 
 
