@@ -10,7 +10,6 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from evoctl.config import ConfigError, load_config
-from evoctl.control.bilevel import BetaParams
 from evoctl.control.lowlevel import VARIANTS, InputNorm
 from evoctl.learn import pgpe
 from evoctl.learn.evocontrol import EvoControl
@@ -92,7 +91,7 @@ def test_init_center_zeros_starts_pgpe_at_zero_and_ppo_from_the_network():
     assert np.array_equal(np.asarray(j1.beta_flat), np.asarray(network.beta_flat))
 
 
-def test_obs_norm_takes_the_pd_statistics_once_and_beta_nn_reads_standardised_inputs(es_state):
+def test_obs_norm_takes_the_pd_statistics_once_and_beta_nn_reads_standardised_inputs(units, es_state):
     """`es.obs_norm: first_es`: the first ES phase that evolves beta_NN (alpha < 1) takes the mean and variance of
     beta_NN's observation over its first generation's episodes under the PD law, once; beta_NN then reads
     (obs - mean) / std, which for inputs inside the clip is the raw-input network with its first layer folded."""
@@ -112,19 +111,27 @@ def test_obs_norm_takes_the_pd_statistics_once_and_beta_nn_reads_standardised_in
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(again.beta_norm),
                                                       jax.tree_util.tree_leaves(norm)))  # taken once, kept
 
-    # standardised inputs = the folded first layer on raw ones (a wide std keeps every input inside the clip)
+    # Standardised inputs = the folded first layer on raw ones (a wide std keeps every input inside the clip), on the
+    # paths the product takes: the ES members' fitness (Units, as a worker scores a chunk; std 0, so every member is
+    # the centre) and the evaluation (the trained controller).
     mean = jnp.linspace(-0.3, 0.3, bl.beta.input_size)
     wide = InputNorm(mean, jnp.full_like(mean, 400.0), jnp.ones(()))
     params = bl.beta.unravel(es_state.beta_flat)
     first = params["params"]["Dense_0"]
     kernel = first["kernel"] / 20.0
     folded = {"params": {**params["params"], "Dense_0": {"kernel": kernel, "bias": first["bias"] - mean @ kernel}}}
-    policy, rho_params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(es_state.ppo)
-    key = jax.random.PRNGKey(3)
-    ret = jax.jit(lambda b: bl.episode_return(key, policy, rho_params, b))
-    normed = ret(BetaParams(es_state.beta_flat, es_state.alpha, wide))
-    assert float(normed) == pytest.approx(float(ret(BetaParams(ravel_pytree(folded)[0], es_state.alpha))), rel=1e-4)
-    assert float(normed) != float(ret(BetaParams(es_state.beta_flat, es_state.alpha)))
+    folded_flat = ravel_pytree(folded)[0]
+    P = ec.cfg.es.pop_size
+    centre = dict(units.es_inputs(es_state), std=np.zeros_like(es_state.pgpe.std))
+    normed = units_for(tiny("es.obs_norm=first_es")).slice_fitness(
+        dict(centre, center=np.asarray(es_state.beta_flat), beta_norm=jax.device_get(wide)), 0, P)
+    raw_folded = units.slice_fitness(dict(centre, center=np.asarray(folded_flat)), 0, P)
+    np.testing.assert_allclose(normed, raw_folded, rtol=1e-4)
+    assert not np.allclose(normed, units.slice_fitness(dict(centre, center=np.asarray(es_state.beta_flat)), 0, P))
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    evaluate = jax.jit(ec.evaluation_returns)
+    np.testing.assert_allclose(evaluate(es_state.replace(beta_norm=wide), keys),
+                               evaluate(es_state.replace(beta_flat=folded_flat), keys), rtol=1e-4)
 
 
 @pytest.mark.parametrize("overrides", [["method=pd_position"], ["low_level=ppo"]])
