@@ -28,8 +28,9 @@
 #                                             # for 1 and 3 of Ant)
 #   bash benchmarks/gpu_benchmarks.sh R OUT   # the paper's tables: reproduce.py --budget paper (REPRODUCE_ARGS, default
 #                                             # --table 3) on the committed jsonl, until the budget ends; each cell
-#                                             # cut off goes to OUT/unfinished-<cell>.tar.gz (RUNS_IN=those files,
-#                                             # separated by spaces, in a later part R, continues them)
+#                                             # cut off goes to OUT/unfinished-<cell>.tar.gz, split in .partNN
+#                                             # files over 15 MiB (RUNS_IN=those files, separated by spaces, in a
+#                                             # later part R, continues them)
 #   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
 #                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
 #                                             # before_es --obs-norms none first_es), one cell at a time, each
@@ -176,7 +177,13 @@ R)
   tables=$runs/tables
   mkdir -p "$tables"
   # shellcheck disable=SC2086  # RUNS_IN is a list of archives
-  for archive in ${RUNS_IN:-}; do tar -xzf "$archive" -C "$tables"; done
+  for archive in ${RUNS_IN:-}; do
+    case $archive in
+      *.part00) cat "${archive%.part00}".part?? | tar -xzf - -C "$tables" ;;  # a split archive, joined
+      *.part??) ;;  # read with its part00
+      *) tar -xzf "$archive" -C "$tables" ;;
+    esac
+  done
   # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
   timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"

@@ -2,12 +2,14 @@
 later time slot): one .tar.gz a cell, holding its configs, metrics and, of each seed, the checkpoint of the newest
 unit every seed has (what `RunGroup.open` resumes from; the older ones stay behind). A cell an archive keeps each
 file small where transfers limit a file's size: a large cell (HumanoidStandup's checkpoints are hundreds of MiB)
-then holds back itself alone, not every cell beside it.
+then holds back itself alone, not every cell beside it. An archive larger than --part-mib (15 MiB: transfers refuse
+files over 16 MiB) is split into unfinished-<cell dir>.tar.gz.part00, .part01, ... to be joined before unpacking.
 
     python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT_DIR   # writes OUT_DIR/unfinished-<cell dir>.tar.gz
 
 A cell (RUNS_DIR/<cell>-s<seeds>/) is finished when each of its seeds has a row in one of RESULTS_DIR's
-reproduce-*.jsonl files. Unpack each with `tar -xzf ARCHIVE -C RUNS_DIR` and run reproduce.py with that --runs-dir:
+reproduce-*.jsonl files. Unpack each with `tar -xzf ARCHIVE -C RUNS_DIR` (split ones with
+`cat ARCHIVE.part?? | tar -xzf - -C RUNS_DIR`) and run reproduce.py with that --runs-dir:
 those cells continue where they stopped. Prints what it packed; writes no archive when every cell is finished.
 """
 
@@ -54,11 +56,25 @@ def files_to_keep(cell_dir: Path, seeds: list[int]) -> list[Path]:
     return [p for p in sorted(cell_dir.rglob("*")) if p.is_file() and (p.parent.name != "checkpoints" or p in keep)]
 
 
+def split(path: Path, part_bytes: int) -> list[Path]:
+    """PATH itself when it fits in part_bytes, else PATH.part00, .part01, ... (each at most part_bytes) in its place."""
+    if path.stat().st_size <= part_bytes:
+        return [path]
+    parts = []
+    with path.open("rb") as whole:
+        while chunk := whole.read(part_bytes):
+            parts.append(path.with_name(f"{path.name}.part{len(parts):02d}"))
+            parts[-1].write_bytes(chunk)
+    path.unlink()
+    return parts
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", type=Path)
     ap.add_argument("results", type=Path)
     ap.add_argument("out", type=Path, help="folder for the archives, unfinished-<cell dir>.tar.gz")
+    ap.add_argument("--part-mib", type=float, default=15.0, help="split archives larger than this (MiB)")
     args = ap.parse_args(argv)
     if not args.runs.is_dir():
         print(f"pack_runs.py: {args.runs}: no such runs directory", file=sys.stderr)
@@ -73,7 +89,10 @@ def main(argv=None) -> int:
         with tarfile.open(archive, "w:gz") as tar:
             for f in files_to_keep(cell_dir, seeds):
                 tar.add(f, arcname=str(f.relative_to(args.runs)))
-        print(f"packed: {cell_dir.name} in {archive} ({archive.stat().st_size / 2**20:.1f} MiB)")
+        size_mib = archive.stat().st_size / 2**20
+        parts = split(archive, int(args.part_mib * 2**20))
+        where = archive if parts == [archive] else f"{len(parts)} parts {archive}.part00.."
+        print(f"packed: {cell_dir.name} in {where} ({size_mib:.1f} MiB)")
     return 0
 
 

@@ -5,6 +5,7 @@ run directory's checkpoint to the same returns as the uninterrupted cell."""
 from __future__ import annotations
 
 import json
+import random
 import runpy
 import signal
 import tarfile
@@ -93,3 +94,23 @@ def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path
     assert names == [f"{cell}/config.yaml", f"{cell}/s0/checkpoints/ckpt-00000016.parquet", f"{cell}/s0/metrics.parquet",
                      f"{cell}/s1/checkpoints/ckpt-00000016.parquet", f"{cell}/s1/metrics.parquet"]
     assert pack([str(tmp_path / "nowhere"), str(results), str(tmp_path / "x")]) == 2
+
+
+def test_an_archive_over_the_part_size_is_split_and_joins_back_to_the_cell(tmp_path):
+    pack = runpy.run_path(str(ROOT / "benchmarks" / "pack_runs.py"), run_name="pack_runs")["main"]
+    runs, results, out = tmp_path / "runs", tmp_path / "results", tmp_path / "out"
+    cell = "t3-pusher-evocontrol-full_state-s0"
+    ck = runs / cell / "s0" / "checkpoints"
+    ck.mkdir(parents=True)
+    payload = random.Random(0).randbytes(3 * 2**20)  # incompressible: the archive stays about 3 MiB
+    (ck / "ckpt-00000008.parquet").write_bytes(payload)
+    results.mkdir()
+    assert pack([str(runs), str(results), str(out), "--part-mib", "1"]) == 0
+    parts = sorted(p.name for p in out.iterdir())
+    assert parts == [f"unfinished-{cell}.tar.gz.part{i:02d}" for i in range(4)]
+    assert all((out / p).stat().st_size <= 2**20 for p in parts)
+    joined = tmp_path / "joined.tar.gz"
+    joined.write_bytes(b"".join((out / p).read_bytes() for p in parts))
+    with tarfile.open(joined) as tar:
+        member = tar.extractfile(f"{cell}/s0/checkpoints/ckpt-00000008.parquet")
+        assert member.read() == payload
