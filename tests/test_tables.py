@@ -1,6 +1,6 @@
 """Tables 3-5 from reproduce.py's jsonl (`evoctl.eval.results`, `benchmarks/tables.py`): pooling over seeds and
 devices, the normalised score against hand-computed values, "not run" cells, the across-seed bootstrap, Table 5's
-Kd rules and Kp-free rows, and the README's generated blocks."""
+Kd rules and Kp-free rows, the README's generated blocks, and the learning-curve figures."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from evoctl.eval import paper
+from evoctl.eval.plots import pooled_curve
 from evoctl.eval.results import (
     NOT_RUN,
     CellKey,
@@ -23,6 +24,7 @@ from evoctl.eval.results import (
     read_rows,
     render_blocks,
     render_document,
+    section_curves,
 )
 from evoctl.eval.stats import Z95, seed_bootstrap_ci
 
@@ -196,3 +198,48 @@ def test_the_results_readme_holds_what_the_committed_jsonl_generates():
     blocks = render_blocks(read_rows(sorted(RESULTS.glob("reproduce-*.jsonl"))))
     regenerate = "python benchmarks/tables.py --update benchmarks/results/README.md"
     assert fill_blocks(readme, blocks) == readme, f"the README's tables are not the jsonl's: run {regenerate}"
+
+
+def curve(rho, means, stds, episodes=2):
+    return {"step": list(range(len(rho))), "rho_steps": rho, "env_steps": [16 * x for x in rho],
+            "return_mean": means, "return_std": stds, "episodes": [episodes] * len(rho),
+            "alpha": [1.0] * len(rho), "section": [0] * len(rho)}
+
+
+def test_learning_curve_figures_pool_each_rows_seeds_and_draw_random_as_its_level(tmp_path):
+    rows = [
+        row("t3-hopper-random", "random", 0, [-4, -2], curve=curve([0], [-3.0], [1.0])),
+        row("t3-hopper-pd_position", "pd_position", 0, [1, 1], curve=curve([0, 100], [0.0, 2.0], [0.0, 0.0])),
+        row("t3-hopper-pd_position", "pd_position", 1, [1, 1], curve=curve([0, 100], [2.0, 4.0], [0.0, 0.0])),
+        row("t3-hopper-torque_lf", "torque_lf", 0, [0, 0]),  # no curve recorded: no line
+        row("t3-hopper-evocontrol-full_state", "evocontrol", 0, [5, 5], variant="full_state", alpha=0.125,
+            alpha_zero={"mean_return": 4.0, "returns": [4, 4], "alpha": 0.0},
+            curve=curve([0, 50, 50], [1.0, 2.0, 6.0], [0.0, 1.0, 1.0])),  # before and after ES at rho 50
+    ]
+    (section,) = [s for s in build_table("3", "paper", build_cells(rows)).sections if s.env == "hopper"]
+    lines = {ln.label: ln for ln in section_curves(section)}
+    # Random is its evaluation's mean; the α = 0 line is the same runs (no curve of its own); torque_lf has none
+    assert list(lines) == ["Fixed Cont. - PD Position", "Fixed Cont. - Random", "EvoControl (Full State)"]
+    assert lines["Fixed Cont. - Random"].level == -3.0 and not lines["Fixed Cont. - Random"].curves
+    xs, mean, std = pooled_curve(lines["Fixed Cont. - PD Position"].curves)
+    # seed means 0 and 2 at rho 0 (each seed's 2 episodes tight): mean 1, pooled std sqrt((2*1 + 2*1) / 3)
+    assert xs.tolist() == [0, 100] and mean.tolist() == [1.0, 3.0] and std == pytest.approx([math.sqrt(4 / 3)] * 2)
+    xs, mean, _ = pooled_curve(lines["EvoControl (Full State)"].curves)
+    assert xs.tolist() == [0, 50, 50] and mean.tolist() == [1.0, 2.0, 6.0]  # the ES phase is a vertical step
+
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "reproduce-paper-cpu.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    main = runpy.run_path(str(ROOT / "benchmarks" / "tables.py"), run_name="tables")["main"]
+    assert main(["--results", str(results), "--figures", str(tmp_path / "figures")]) == 0
+    (png,) = (tmp_path / "figures").iterdir()
+    assert png.name == "learning_curves-t3-hopper-paper-cpu.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_committed_figures_are_those_the_committed_jsonl_generates():
+    plan = runpy.run_path(str(ROOT / "benchmarks" / "tables.py"), run_name="tables")["figure_plan"]
+    expected = {name for name, _, _ in plan(read_rows(sorted(RESULTS.glob("reproduce-*.jsonl"))), None)}
+    committed = {p.name for p in (RESULTS / "figures").glob("learning_curves-*.png")}
+    regenerate = "python benchmarks/tables.py --figures benchmarks/results/figures"
+    assert committed == expected, f"the figures are not the jsonl's: run {regenerate}"

@@ -147,13 +147,11 @@ def plot_learning_curves(t: dict, path: Path) -> Path:
     evaluated = any(recorded)
     for g, color, own in zip(groups, _colors(len(groups)), recorded):
         if g.method == "random":  # never trained: its evaluation return is the line
-            ax.axhline(g.mean_return, color=color, ls="--", label=f"{g.label} (evaluation)")
+            _draw_level(ax, g.label, g.mean_return, color)
             continue
         if evaluated:
             if own:
-                xs, mean, std = pooled_curve(own)
-                ax.plot(xs, mean, color=color, marker=".", ms=3, label=f"{g.label} ({_seeds(len(own))})")
-                ax.fill_between(xs, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+                _draw_evaluation(ax, g.label, own, color)
             continue
         curves = []
         for r in g.runs:
@@ -168,16 +166,48 @@ def plot_learning_curves(t: dict, path: Path) -> Path:
         ax.plot(xs, mean, color=color, label=f"{g.label} ({_seeds(len(curves))})")
         if len(curves) > 1:
             ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
-    ax.set_xlabel("ρ policy steps")
     if evaluated:
-        ax.set_ylabel("evaluation return R (mean over seeds, ±1 std shaded)")
-        ax.set_title(f"Evaluation return R vs ρ policy steps — {table_title(t).replace('`', '')}")
+        _label_evaluation_axes(ax, table_title(t).replace('`', ''))
     else:
+        ax.set_xlabel("ρ policy steps")
         ax.set_ylabel("training episode return")
         ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    return _save(fig, path)
+
+
+def plot_results_curves(title: str, lines: list, path: Path) -> Path:
+    """Figures 3-12 from a results file's rows (`eval.results.section_curves`: each a label, its seeds' recorded
+    curves, or a level for Random), drawn as the report draws them."""
+    fig = _figure(8, 4.5)
+    ax = fig.add_subplot(1, 1, 1)
+    for ln, color in zip(lines, _colors(len(lines))):
+        if ln.level is not None:
+            _draw_level(ax, ln.label, ln.level, color)
+        elif ln.curves:
+            _draw_evaluation(ax, ln.label, ln.curves, color)
+    _label_evaluation_axes(ax, title)
+    return _save(fig, path)
+
+
+def _draw_level(ax, label: str, value: float, color) -> None:
+    ax.axhline(value, color=color, ls="--", label=f"{label} (evaluation)")
+
+
+def _draw_evaluation(ax, label: str, curves: list[dict], color) -> None:
+    """A group's recorded curves: the mean over its seeds, ±1 std of their pooled evaluation episodes shaded."""
+    xs, mean, std = pooled_curve(curves)
+    ax.plot(xs, mean, color=color, marker=".", ms=3, label=f"{label} ({_seeds(len(curves))})")
+    ax.fill_between(xs, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+
+
+def _label_evaluation_axes(ax, title: str) -> None:
+    ax.set_xlabel("ρ policy steps")
+    ax.set_ylabel("evaluation return R (mean over seeds, ±1 std shaded)")
+    ax.set_title(f"Evaluation return R vs ρ policy steps — {title}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    return _save(fig, path)
 
 
 def _q_samples(g: Group) -> tuple[np.ndarray, list]:

@@ -84,6 +84,7 @@ class Run:
     alpha: float | None
     returns: np.ndarray | None
     zero: np.ndarray | None
+    curve: dict | None = None  # the periodic evaluation during training (`io.metrics.read_curve`'s keys), if any
 
 
 @dataclass
@@ -162,7 +163,17 @@ def _run(rec: dict, name: str, seed: int, method: str) -> Run:
               seeds_together=int(rec.get("seeds_together") or 1),
               cells_at_once=int(rec.get("cells_at_once") or 1),
               alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
-              returns=None if zero_main else main, zero=zero)
+              returns=None if zero_main else main, zero=zero, curve=_curve(rec.get("curve"), name))
+
+
+def _curve(curve: dict | None, name: str) -> dict | None:
+    """A row's learning curve as arrays, or None where it recorded none (an empty curve counts as none)."""
+    if not curve or not curve.get("step"):
+        return None
+    keys = ("step", "rho_steps", "return_mean", "return_std", "episodes")
+    if any(k not in curve for k in keys) or len({len(curve[k]) for k in keys}) != 1:
+        raise ResultsError(f"{name}: a curve needs {', '.join(keys)} of one length")
+    return {k: np.asarray(curve[k], np.int64 if k == "step" else np.float64) for k in keys}
 
 
 def _ablation_table(a: re.Match) -> str:
@@ -390,6 +401,33 @@ def build_table(table: str, budget: str, cells: dict[tuple[str, CellKey], Cell])
             sections += [Section(f"{prefix}K_p = {kp:g}", e, kp, _lines(table, e, kp, own)) for kp in kps]
     refs = {e: reference([c for k, c in own.items() if k.env == e]) for e in envs}
     return Table(table, budget, sections, refs)
+
+
+@dataclass(frozen=True)
+class CurveLine:
+    """One row's learning curves in a figure: every seed's periodic evaluation, or (Random, which trains nothing)
+    its evaluation's mean as a level line."""
+
+    label: str
+    curves: list[dict]
+    level: float | None = None
+
+
+def section_curves(section: Section) -> list[CurveLine]:
+    """The learning curves (Figures 3-12) of a table section's measured rows, in the table's order; EvoControl's
+    α = 0 lines are evaluations of the end of the same runs, so they add no curve."""
+    out = []
+    for ln in section.lines:
+        if ln.cell is None or ln.zero:
+            continue
+        if ln.key.row == "random":
+            if ln.stats is not None:
+                out.append(CurveLine(ln.label, [], ln.stats.mean))
+            continue
+        curves = [r.curve for r in ln.cell.runs if r.curve is not None]
+        if curves:
+            out.append(CurveLine(ln.label, curves))
+    return out
 
 
 # --- Markdown -----------------------------------------------------------------------------------------------------
