@@ -189,15 +189,17 @@ def test_at_alpha_one_beta_nn_cannot_change_the_rollout(units, es_state):
     assert np.ptp(at_075) > 0
 
 
-def test_pick_best_takes_the_best_member_and_center_the_centre():
-    best_ec = units_for(tiny("es.pick=best"))
-    center_ec = units_for(tiny("es.pick=center"))
+def test_pick_best_takes_the_best_member_and_center_the_centre(es_state):
+    """From section 1's ES phase to its end (the shared state: no PPO phase replayed): `best` hands the next
+    section the best noisy member of the section's generations, `center` the PGPE centre."""
     final = {}
-    for ec_, pick in ((best_ec, "best"), (center_ec, "center")):
-        state = ec_.init()
-        while int(state.phase) != DONE:
+    for pick in ("best", "center"):
+        units = units_for(tiny(f"es.pick={pick}"))
+        state = es_state
+        while int(state.section) == 1:
             before_end = state
-            state, kind, _ = step(ec_, state)
+            state, kind, _ = step(units, state)
+            assert kind in ("es", "section")  # its generations, then the section's end
         expected = before_end.section_best if pick == "best" else before_end.pgpe.center
         assert np.array_equal(np.asarray(state.beta_flat), np.asarray(expected))
         final[pick] = np.asarray(state.beta_flat)

@@ -196,14 +196,14 @@ def test_ray_workers_give_a_groups_in_process_bits(cfg, uninterrupted, tmp_path)
     _, reference = uninterrupted  # the in-process group: its programs, compiled once, are the workers' cache hits
     ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False)
     try:
+        # Two workers, each scoring a share of every generation's population for all seeds at once (how the
+        # count itself changes nothing is tests/test_service.py's 1-2-3 workers test).
         pool = ESWorkerPool(cfg, workers=2)
         learner = RemoteLearner(cfg, gpu=False)
         try:
             assert pool.wait_ready(2, READY_S) == 2
-            for n in (1, 2):
-                pool.scale(n)
-                final = RunGroup.create(tmp_path / f"w{n}", cfg).train(executor=RayExecutor(pool, learner))
-                assert_same_bits(reference, final)
+            final = RunGroup.create(tmp_path / "w2", cfg).train(executor=RayExecutor(pool, learner))
+            assert_same_bits(reference, final)
         finally:
             pool.close()
             learner.close()
