@@ -48,21 +48,21 @@ def uninterrupted(cfg, tmp_path_factory):
 def test_each_seed_of_a_group_is_that_seed_trained_alone(cfg, uninterrupted):
     """The batched program is not the single-seed one, so a CPU's float32 rounding may differ (measured on the tiny
     config: PPO's parameters and env states to a few 1e-8 of their scale, the ES state bitwise). Every float leaf
-    agrees to 1e-5 of its scale, every integer, key and counter exactly."""
+    agrees to 1e-5 of its scale, every integer, key and counter exactly. One seed is trained alone (each costs a
+    whole run): the last, neither the group's first member nor the config's default seed, so neither a shifted
+    index nor a key drawn from the default seed could pass."""
     _, group = uninterrupted
-    for i, seed in enumerate(SEEDS):
-        if seed == 1:
-            continue  # two seeds suffice: the first and one whose key differs from the config's default seed
-        alone = run_to_end(units_for(cfg.seed_config(seed)))
-        for x, y in zip(leaves(seed_state(group, i)), leaves(alone)):
-            assert x.dtype == y.dtype and x.shape == y.shape
-            if x.dtype.kind == "f" and x.size:
-                finite = np.isfinite(y)
-                assert np.array_equal(np.isfinite(x), finite)
-                scale = max(1.0, float(np.abs(y[finite]).max(initial=0.0)))
-                assert float(np.abs(x[finite] - y[finite]).max(initial=0.0)) <= 1e-5 * scale
-            else:
-                assert np.array_equal(x, y)
+    i = len(SEEDS) - 1
+    alone = run_to_end(units_for(cfg.seed_config(SEEDS[i])))
+    for x, y in zip(leaves(seed_state(group, i)), leaves(alone)):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        if x.dtype.kind == "f" and x.size:
+            finite = np.isfinite(y)
+            assert np.array_equal(np.isfinite(x), finite)
+            scale = max(1.0, float(np.abs(y[finite]).max(initial=0.0)))
+            assert float(np.abs(x[finite] - y[finite]).max(initial=0.0)) <= 1e-5 * scale
+        else:
+            assert np.array_equal(x, y)
     assert int(group.phase[0]) == 2 and not np.array_equal(np.asarray(group.beta_flat[0]), np.asarray(group.beta_flat[2]))
 
 

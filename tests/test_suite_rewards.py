@@ -26,7 +26,8 @@ def suite_envs():
 @pytest.mark.parametrize("name", list(SUITE))
 def test_reward_has_no_action_term(name, suite_envs):
     """evoctl's reward is brax's (default weights) minus brax's own reported action penalty, which is not zero for
-    these actions; where brax has none (the pendulums), it is brax's reward. Both from the same state and action."""
+    these actions; where brax has none (the pendulums), it is brax's reward. Both from the same state and action,
+    and the same physics step: brax's env is handed evoctl's stepped state (one MJX step compiles, not two)."""
     ours, spec = suite_envs[name], SUITE[name]
     with mujoco_warnings_as_python_warnings():  # brax's halfcheetah.xml: MuJoCo's deprecation, not a log file
         theirs = brax_envs.get_environment(name, backend="mjx", n_frames=1)
@@ -36,7 +37,9 @@ def test_reward_has_no_action_term(name, suite_envs):
     @jax.jit
     def both(key):
         s = ours.reset(key)
-        return ours.step(s, action), theirs.step(s, action)
+        mine = ours.step(s, action)
+        theirs.pipeline_step = lambda pipeline_state, act: mine.pipeline_state
+        return mine, theirs.step(s, action)
 
     mine, default = both(jax.random.PRNGKey(5))
     if spec.control_metric is None:
