@@ -41,3 +41,18 @@ def safety():
 def constant_policy(params, obs, key):
     """A policy whose 'parameters' are the action itself: one compiled rollout serves every target."""
     return params
+
+
+# The longest test files first (by their measured time on 2 CPU cores, compiles included): pytest-xdist hands whole
+# files (`--dist loadfile`) to its workers in collection order (`--no-loadscope-reorder`: not by test count), so a
+# long file collected last would run alone at the end while the other worker idles. Longest-first packs the two
+# workers to within the shortest files.
+LONGEST_FIRST = ("test_brax_suite.py", "test_service.py", "test_suite_rewards.py", "test_evocontrol.py",
+                 "test_seeds.py", "test_envs.py", "test_report.py", "test_cli.py", "test_checkpoint_format.py",
+                 "test_suite_native.py", "test_ppo.py", "test_gpu_determinism.py", "test_control.py",
+                 "test_suite_training.py", "test_low_ppo.py", "test_pgpe.py", "test_programs.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
