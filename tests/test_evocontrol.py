@@ -221,7 +221,10 @@ def test_evolution_raises_mean_fitness():
     assert last > first
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+# CI runs Full State here (PGPE's update is the same for every variant); every variant's beta_NN also drives a
+# suite env's bilevel rollout in CI (test_brax_suite's COMBOS). The others: -m slow.
+@pytest.mark.parametrize("variant", [v if v == "full_state" else pytest.param(v, marks=pytest.mark.slow)
+                                     for v in VARIANTS])
 def test_every_variant_runs_one_generation(variant):
     units = units_for(tiny(f"variant={variant}"))
     ec = units.ec

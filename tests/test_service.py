@@ -240,6 +240,7 @@ def fake_gpu_node(cluster, num_cpus: int, num_gpus: int):
     assert not any(n.get("GPU") for n in alive_nodes())
 
 
+@pytest.mark.slow  # a GPU host's placement, on fake GPUs: CI's 20 minutes; run with -m slow
 def test_on_a_gpu_host_one_worker_per_gpu_and_the_learner_beside_one(cluster):
     """`service.workers: auto` on a host with 4 GPUs: 4 ES workers, each on a GPU of its own, and the PPO learner
     placed beside one of them, with the options the pool and the learner really ask for; a fifth worker would have
@@ -264,6 +265,7 @@ def test_on_a_gpu_host_one_worker_per_gpu_and_the_learner_beside_one(cluster):
                 ray.kill(p)
 
 
+@pytest.mark.slow  # a GPU host's placement, on fake GPUs: CI's 20 minutes; run with -m slow
 def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
     """GPU workers that compiled apart could autotune to other kernels, and so give other fitness bits: the pool
     starts one, and the others only once it is ready (they then load its executable from the shared cache). Here on

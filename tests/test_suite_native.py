@@ -205,6 +205,7 @@ def test_kd_rule_critically_damps_each_ant_joint():
         assert half_overshoot > 0.01, summary  # the overshoot bound can fail: zeta 0.5 breaks it
 
 
+@pytest.mark.slow  # a non-default option (env_options): CI's 20 minutes; run with -m slow
 def test_solver_options_reach_mjx_and_a_line_search_cap_keeps_halfcheetah_bits():
     """`env_options` solver overrides set the MuJoCo model and the MJX model alike and reach the physics (2 solver
     iterations, which have not converged, move the trajectory), and a line-search cap of 8 gives HalfCheetah
