@@ -166,14 +166,11 @@ def plot_learning_curves(t: dict, path: Path) -> Path:
         ax.plot(xs, mean, color=color, label=f"{g.label} ({_seeds(len(curves))})")
         if len(curves) > 1:
             ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
+    title = table_title(t).replace('`', '')
     if evaluated:
-        _label_evaluation_axes(ax, table_title(t).replace('`', ''))
+        _label_evaluation_axes(ax, title)
     else:
-        ax.set_xlabel("ρ policy steps")
-        ax.set_ylabel("training episode return")
-        ax.set_title(f"Return vs ρ policy steps — {table_title(t).replace('`', '')}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
+        _label_axes(ax, "training episode return", f"Return vs ρ policy steps — {title}")
     return _save(fig, path)
 
 
@@ -203,9 +200,14 @@ def _draw_evaluation(ax, label: str, curves: list[dict], color) -> None:
 
 
 def _label_evaluation_axes(ax, title: str) -> None:
+    _label_axes(ax, "evaluation return R (mean over seeds, ±1 std shaded)",
+                f"Evaluation return R vs ρ policy steps — {title}")
+
+
+def _label_axes(ax, ylabel: str, title: str) -> None:
     ax.set_xlabel("ρ policy steps")
-    ax.set_ylabel("evaluation return R (mean over seeds, ±1 std shaded)")
-    ax.set_title(f"Evaluation return R vs ρ policy steps — {title}")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
 
