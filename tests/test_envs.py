@@ -262,7 +262,9 @@ def test_safety_reacher_limit_impact_agrees_with_native_mujoco():
 
 def test_environments_build_without_compiling_copies(reacher):
     """brax's model loader copies every leaf with jnp.array, one compiled copy program per distinct shape;
-    evoctl's loader gives the same system (structure, values, dtypes, weak types) without compiling anything."""
+    evoctl's loader gives the same system (structure, values, dtypes, weak types) without compiling anything.
+    The counter is shown to see compiles with a function no test has compiled before (brax's own loader may
+    compile nothing here: an earlier test in this process may have compiled its copies already)."""
     import logging
 
     from brax.io import mjcf
@@ -283,10 +285,11 @@ def test_environments_build_without_compiling_copies(reacher):
         with jax.log_compiles(True):
             ours = brax_system(model)
             assert compiles == [], compiles
-            theirs = mjcf.load_model(model)
-            assert compiles, "brax's own loader compiles copies (else this test checks nothing)"
+            jax.jit(lambda x: x * 3.0 - 1.0)(np.zeros(7, np.float32))
+            assert compiles, "a fresh jit compiles (else this test checks nothing)"
     finally:
         logger.removeHandler(handler)
+    theirs = mjcf.load_model(model)
     a, b = jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)
     assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(theirs)
     for x, y in zip(a, b):
