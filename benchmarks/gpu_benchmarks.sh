@@ -30,7 +30,9 @@
 #                                             # --table 3) on the committed jsonl, until the budget ends; each cell
 #                                             # cut off goes to OUT/unfinished-<cell>.tar.gz, split in .partNN
 #                                             # files over 15 MiB (RUNS_IN=those files, separated by spaces, in a
-#                                             # later part R, continues them)
+#                                             # later part R, continues them); CACHE_OUT=1 packs JAX's compilation
+#                                             # cache to OUT/jax-cache.tar.gz (split likewise), CACHE_IN=those
+#                                             # files unpacks it first (its size is printed either way)
 #   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
 #                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
 #                                             # before_es --obs-norms none first_es), one cell at a time, each
@@ -184,10 +186,31 @@ R)
       *) tar -xzf "$archive" -C "$tables" ;;
     esac
   done
+  # JAX's compilation cache (with evoctl's exported programs): its files from an earlier part R (CACHE_IN, split ones
+  # by their part00) spare a continued cell its compiles; the key names the GPU, so another kind compiles anew.
+  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$runs/jax-cache}
+  mkdir -p "$JAX_COMPILATION_CACHE_DIR"
+  # shellcheck disable=SC2086  # CACHE_IN is a list of archives
+  for archive in ${CACHE_IN:-}; do
+    case $archive in
+      *.part00) cat "${archive%.part00}".part?? | tar -xzf - -C "$JAX_COMPILATION_CACHE_DIR" ;;
+      *.part??) ;;
+      *) tar -xzf "$archive" -C "$JAX_COMPILATION_CACHE_DIR" ;;
+    esac
+  done
   # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
   timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out"
+  echo "compilation cache: $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) in" \
+    "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files"
+  if [ "${CACHE_OUT:-0}" = 1 ]; then  # OUT/jax-cache.tar.gz, split in .partNN files over 15 MiB as pack_runs.py does
+    tar -czf "$out/jax-cache.tar.gz" -C "$JAX_COMPILATION_CACHE_DIR" .
+    if [ "$(stat -c %s "$out/jax-cache.tar.gz")" -gt $(( 15 * 1024 * 1024 )) ]; then
+      split -b 15M -d -a 2 "$out/jax-cache.tar.gz" "$out/jax-cache.tar.gz.part" && rm "$out/jax-cache.tar.gz"
+    fi
+    ls -l "$out"/jax-cache.tar.gz*
+  fi
   ;;
 E)
   # shellcheck disable=SC2086  # BOUNDARY_ARGS is a list of arguments
