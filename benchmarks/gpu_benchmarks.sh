@@ -47,6 +47,16 @@ mkdir -p "$out" "$runs"
 t0=$(date +%s)
 budget=${BUDGET_S:-560}  # seconds a part may take; set it lower where a part must end sooner
 left() { echo $(( budget - ($(date +%s) - t0) )); }
+unpack_into() {  # DIR ARCHIVE...: each .tar.gz into DIR; a split one (.part00, .part01, ...) joined from its part00
+  local dir=$1 archive; shift
+  for archive in "$@"; do
+    case $archive in
+      *.part00) cat "${archive%.part00}".part?? | tar -xzf - -C "$dir" ;;
+      *.part??) ;;  # read with its part00
+      *) tar -xzf "$archive" -C "$dir" ;;
+    esac
+  done
+}
 compile_s=${COMPILE_S:-$(( budget / 2 ))}  # S and V: seconds their compile pass may take (HumanoidStandup: about 480)
 nvidia-smi -L 2>/dev/null
 # The paper's generation, for Ray: 512 x 16 rollouts x 1000 steps (ray_overhead.py's defaults are CPU-sized).
@@ -179,37 +189,23 @@ R)
   tables=$runs/tables
   mkdir -p "$tables"
   # shellcheck disable=SC2086  # RUNS_IN is a list of archives
-  for archive in ${RUNS_IN:-}; do
-    case $archive in
-      *.part00) cat "${archive%.part00}".part?? | tar -xzf - -C "$tables" ;;  # a split archive, joined
-      *.part??) ;;  # read with its part00
-      *) tar -xzf "$archive" -C "$tables" ;;
-    esac
-  done
-  # JAX's compilation cache (with evoctl's exported programs): its files from an earlier part R (CACHE_IN, split ones
-  # by their part00) spare a continued cell its compiles; the key names the GPU, so another kind compiles anew.
+  unpack_into "$tables" ${RUNS_IN:-}
+  # JAX's compilation cache (with evoctl's exported programs): its files from an earlier part R (CACHE_IN) spare a
+  # continued cell its compiles. A GPU's keys name the GPU and the cache's path, so it is unpacked at the path it
+  # was packed from; another kind of GPU compiles anew.
   export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$runs/jax-cache}
   mkdir -p "$JAX_COMPILATION_CACHE_DIR"
   # shellcheck disable=SC2086  # CACHE_IN is a list of archives
-  for archive in ${CACHE_IN:-}; do
-    case $archive in
-      *.part00) cat "${archive%.part00}".part?? | tar -xzf - -C "$JAX_COMPILATION_CACHE_DIR" ;;
-      *.part??) ;;
-      *) tar -xzf "$archive" -C "$JAX_COMPILATION_CACHE_DIR" ;;
-    esac
-  done
+  unpack_into "$JAX_COMPILATION_CACHE_DIR" ${CACHE_IN:-}
   # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
   timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out"
   echo "compilation cache: $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) in" \
     "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files"
-  if [ "${CACHE_OUT:-0}" = 1 ]; then  # OUT/jax-cache.tar.gz, split in .partNN files over 15 MiB as pack_runs.py does
+  if [ "${CACHE_OUT:-0}" = 1 ]; then  # OUT/jax-cache.tar.gz, split in .partNN files as pack_runs.py splits archives
     tar -czf "$out/jax-cache.tar.gz" -C "$JAX_COMPILATION_CACHE_DIR" .
-    if [ "$(stat -c %s "$out/jax-cache.tar.gz")" -gt $(( 15 * 1024 * 1024 )) ]; then
-      split -b 15M -d -a 2 "$out/jax-cache.tar.gz" "$out/jax-cache.tar.gz.part" && rm "$out/jax-cache.tar.gz"
-    fi
-    ls -l "$out"/jax-cache.tar.gz*
+    python3 benchmarks/pack_runs.py --split "$out/jax-cache.tar.gz"
   fi
   ;;
 E)

@@ -6,6 +6,7 @@ then holds back itself alone, not every cell beside it. An archive larger than -
 files over 16 MiB) is split into unfinished-<cell dir>.tar.gz.part00, .part01, ... to be joined before unpacking.
 
     python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT_DIR   # writes OUT_DIR/unfinished-<cell dir>.tar.gz
+    python benchmarks/pack_runs.py --split ARCHIVE                  # splits any other file the same way
 
 A cell (RUNS_DIR/<cell>-s<seeds>/) is finished when each of its seeds has a row in one of RESULTS_DIR's
 reproduce-*.jsonl files. Unpack each with `tar -xzf ARCHIVE -C RUNS_DIR` (split ones with
@@ -71,11 +72,23 @@ def split(path: Path, part_bytes: int) -> list[Path]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", type=Path)
-    ap.add_argument("results", type=Path)
-    ap.add_argument("out", type=Path, help="folder for the archives, unfinished-<cell dir>.tar.gz")
+    ap.add_argument("runs", type=Path, nargs="?")
+    ap.add_argument("results", type=Path, nargs="?")
+    ap.add_argument("out", type=Path, nargs="?", help="folder for the archives, unfinished-<cell dir>.tar.gz")
     ap.add_argument("--part-mib", type=float, default=15.0, help="split archives larger than this (MiB)")
+    ap.add_argument("--split", type=Path, metavar="ARCHIVE",
+                    help="only split ARCHIVE in place, as the cells' archives are (e.g. a compilation cache's)")
     args = ap.parse_args(argv)
+    if args.split is not None:
+        if not args.split.is_file():
+            print(f"pack_runs.py: --split: {args.split}: no such file", file=sys.stderr)
+            return 2
+        size_mib = args.split.stat().st_size / 2**20
+        parts = split(args.split, int(args.part_mib * 2**20))
+        print(f"{args.split}: {size_mib:.1f} MiB" + ("" if parts == [args.split] else f" in {len(parts)} parts"))
+        return 0
+    if args.out is None:
+        ap.error("RUNS_DIR RESULTS_DIR OUT_DIR are required (or --split ARCHIVE)")
     if not args.runs.is_dir():
         print(f"pack_runs.py: {args.runs}: no such runs directory", file=sys.stderr)
         return 2

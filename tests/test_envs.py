@@ -261,35 +261,43 @@ def test_safety_reacher_limit_impact_agrees_with_native_mujoco():
 
 
 def test_environments_build_without_compiling_copies(reacher):
-    """brax's model loader copies every leaf with jnp.array, one compiled copy program per distinct shape;
-    evoctl's loader gives the same system (structure, values, dtypes, weak types) without compiling anything.
-    The counter is shown to see compiles with a function no test has compiled before (brax's own loader may
-    compile nothing here: an earlier test in this process may have compiled its copies already)."""
+    """brax's model loader ends by copying every leaf with jnp.array, one compiled `copy` program per distinct shape;
+    evoctl's loader gives the same system (structure, values, dtypes, weak types) without those copies. Both share
+    MJX's own compiles (`put_model`'s staging). JAX's in-memory caches are cleared before each loader, so programs
+    an earlier test in this process compiled are counted again rather than hidden."""
     import logging
 
     from brax.io import mjcf
 
     from evoctl.envs.base import brax_system, load_model
 
-    compiles = []
-
     class Count(logging.Handler):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
         def emit(self, record):
             if record.getMessage().startswith("Compiling"):
-                compiles.append(record.getMessage()[:40])
+                self.names.append(record.getMessage().split(" with")[0].removeprefix("Compiling "))
+
+    def compiled_by(load):
+        jax.clear_caches()
+        handler, logger = Count(), logging.getLogger("jax")
+        logger.addHandler(handler)
+        try:
+            with jax.log_compiles(True):
+                system = load(model)
+        finally:
+            logger.removeHandler(handler)
+        return system, handler.names
 
     model = load_model(reacher.asset, brax_custom=False)
-    handler, logger = Count(), logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            ours = brax_system(model)
-            assert compiles == [], compiles
-            jax.jit(lambda x: x * 3.0 - 1.0)(np.zeros(7, np.float32))
-            assert compiles, "a fresh jit compiles (else this test checks nothing)"
-    finally:
-        logger.removeHandler(handler)
-    theirs = mjcf.load_model(model)
+    ours, ours_compiled = compiled_by(brax_system)
+    theirs, theirs_compiled = compiled_by(mjcf.load_model)
+    copies = [name for name in theirs_compiled if name == "jit(copy)"]
+    assert len(copies) > 10, theirs_compiled  # brax's copies are there to be avoided (else this checks nothing)
+    assert "jit(copy)" not in ours_compiled, ours_compiled
+    assert sorted(ours_compiled) == sorted(n for n in theirs_compiled if n != "jit(copy)")  # MJX's, shared
     a, b = jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)
     assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(theirs)
     for x, y in zip(a, b):

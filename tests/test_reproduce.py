@@ -114,3 +114,20 @@ def test_an_archive_over_the_part_size_is_split_and_joins_back_to_the_cell(tmp_p
     with tarfile.open(joined) as tar:
         member = tar.extractfile(f"{cell}/s0/checkpoints/ckpt-00000008.parquet")
         assert member.read() == payload
+
+
+def test_split_alone_cuts_any_file_into_parts_that_join_back(tmp_path):
+    """`--split` (part R packs the compilation cache with it): parts of at most the part size, joined in name order
+    to the same bytes; a file that fits stays whole; a missing one is refused (exit 2)."""
+    pack = runpy.run_path(str(ROOT / "benchmarks" / "pack_runs.py"), run_name="pack_runs")["main"]
+    payload = random.Random(1).randbytes(2 * 2**20 + 5)
+    big, small = tmp_path / "cache.tar.gz", tmp_path / "small.tar.gz"
+    big.write_bytes(payload)
+    small.write_bytes(b"fits")
+    assert pack(["--split", str(big), "--part-mib", "1"]) == 0
+    parts = sorted(tmp_path.glob("cache.tar.gz.part*"))
+    assert [p.name for p in parts] == [f"cache.tar.gz.part{i:02d}" for i in range(3)] and not big.exists()
+    assert all(p.stat().st_size <= 2**20 for p in parts)
+    assert b"".join(p.read_bytes() for p in parts) == payload
+    assert pack(["--split", str(small), "--part-mib", "1"]) == 0 and small.read_bytes() == b"fits"
+    assert pack(["--split", str(tmp_path / "nowhere")]) == 2
