@@ -251,6 +251,17 @@ def read_measured(out: Path, budget: str) -> dict[str, str | None]:
     return measured
 
 
+ATTEMPTS = "attempts.jsonl"  # in a cell's run dir: reproduce.py's record of each attempt at training it
+
+
+def record_attempt(run_dir: Path, cells_at_once: int, from_s: float | None) -> list[dict]:
+    """Adds this attempt (its device, the cells training beside it, the training seconds before it) to the cell's
+    run dir, which travels with the cell, and returns every attempt so far: a cell continued on another device or
+    beside more cells reports its wall time as that, not as its last attempt alone."""
+    append_row(run_dir / ATTEMPTS, {"device": device_name(), "cells_at_once": cells_at_once, "from_s": from_s or 0.0})
+    return [json.loads(line) for line in (run_dir / ATTEMPTS).read_text().splitlines() if line.strip()]
+
+
 def append_row(path: Path, row: dict) -> None:
     """One jsonl line in one write, under an exclusive lock: cells running at once (--jobs) share the file."""
     data = (json.dumps(row) + "\n").encode()
@@ -370,6 +381,7 @@ def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start:
                   flush=True)
         else:
             run, state = RunGroup.create(run_dir, cfg), None
+        attempts = record_attempt(run_dir, args.cells_at_once, resumed)
         # Status lines named by the cell (plain lines, also on a terminal: --jobs runs several cells at once).
         with reporter(run.ec.schedule, run.progress(state), CellLines(cell), status_every(None)) as progress:
             state = run.train(state, progress=progress)
@@ -388,7 +400,8 @@ def run_cells(jobs, args, runs_dir: Path, log_path: Path, measured: dict, start:
             row["curve"] = {k: v.tolist() for k, v in read_curve(run_dir / f"s{seed}").items()}
             row.update(name=f"{cell}-s{seed}", budget=args.budget, device=device_name(), seeds_together=len(seeds),
                        train_wall_s=train_s, total_wall_s=time.monotonic() - t, run_dir=str(run_dir / f"s{seed}"),
-                       loop=loop, cells_at_once=args.cells_at_once, resumed_after_s=resumed)
+                       loop=loop, cells_at_once=max(a["cells_at_once"] for a in attempts), resumed_after_s=resumed,
+                       attempts=attempts)
             append_row(log_path, row)
             measured[row["name"]] = row["run_dir"]
             done_dirs.append(run_dir / f"s{seed}")

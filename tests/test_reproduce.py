@@ -60,10 +60,21 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
     for r in cut:
         assert len(r["returns"]) == len(r["alpha_zero"]["returns"]) == 8  # eval.episodes, and again at alpha = 0
         assert r["resumed_after_s"] > 0 and r["seeds_together"] == len(SEEDS) and r["cells_at_once"] == 1
+        # the first attempt trained outside reproduce.py: the record starts at the attempt that continued it
+        assert r["attempts"] == [{"device": "cpu", "cells_at_once": 1, "from_s": r["resumed_after_s"]}]
         # every unit of the run, the first attempt's 5 among them: K = 4 sections, 4 x 2 updates, 3 x 2 generations
         assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().out.count("skip (measured)") == len(SEEDS) == len(rows(tmp_path))
+
+
+def test_each_attempt_at_a_cell_is_recorded_in_its_run_dir(reproduce, tmp_path):
+    """A cell cut off beside 3 others and continued alone: both attempts, in order (its rows report the most cells
+    it shared the device with)."""
+    first = reproduce["record_attempt"](tmp_path, 4, None)
+    both = reproduce["record_attempt"](tmp_path, 1, 250.0)
+    assert first == [{"device": "cpu", "cells_at_once": 4, "from_s": 0.0}]
+    assert both == first + [{"device": "cpu", "cells_at_once": 1, "from_s": 250.0}]
 
 
 def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path):

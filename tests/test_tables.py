@@ -106,6 +106,21 @@ def test_not_run_cells_and_the_paper_values(jsonl):
     assert "Not run at all: Ant, HalfCheetah," in md
 
 
+def test_a_run_continued_on_another_device_reports_its_wall_time_as_both(tmp_path):
+    """reproduce.py's `attempts`: a cell begun on an H200 beside 3 other cells and finished on an H100 alone."""
+    attempts = [{"device": "NVIDIA_H200", "cells_at_once": 4, "from_s": 0.0},
+                {"device": "NVIDIA_H100_80GB_HBM3", "cells_at_once": 1, "from_s": 300.0}]
+    path = tmp_path / "reproduce-paper-NVIDIA_H100_80GB_HBM3.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in (
+        row("t3-hopper-random", "random", 0, [-3, -3, -3, -3]),
+        row("t3-hopper-pd_position", "pd_position", 0, [-1, -1, -1, -1], device="NVIDIA_H100_80GB_HBM3",
+            cells_at_once=4, attempts=attempts))))
+    pd = lines_of(build_table("3", "paper", build_cells(read_rows([path]))), "hopper")["Fixed Cont. - PD Position"]
+    assert pd.stats.wall == {"NVIDIA_H100_80GB_HBM3 + NVIDIA_H200": (10.0, 1, 4)}
+    detail = render_blocks(read_rows([path]))["paper-table3"]
+    assert "10 s (H100 + H200, 4 runs at once)" in detail
+
+
 def test_the_bootstrap_is_deterministic_brackets_the_mean_and_resamples_seeds(jsonl):
     t = build_table("3", "paper", build_cells(read_rows([jsonl])))
     for ln in lines_of(t, "hopper").values():

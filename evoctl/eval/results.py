@@ -85,6 +85,11 @@ class Run:
     returns: np.ndarray | None
     zero: np.ndarray | None
     curve: dict | None = None  # the periodic evaluation during training (`io.metrics.read_curve`'s keys), if any
+    wall_device: str = ""  # where train_wall_s was spent: "A + B" for a run continued on another device
+
+    def __post_init__(self):
+        if not self.wall_device:
+            object.__setattr__(self, "wall_device", self.device)
 
 
 @dataclass
@@ -163,7 +168,8 @@ def _run(rec: dict, name: str, seed: int, method: str) -> Run:
               seeds_together=int(rec.get("seeds_together") or 1),
               cells_at_once=int(rec.get("cells_at_once") or 1),
               alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
-              returns=None if zero_main else main, zero=zero, curve=_curve(rec.get("curve"), name))
+              returns=None if zero_main else main, zero=zero, curve=_curve(rec.get("curve"), name),
+              wall_device=" + ".join(sorted({str(a["device"]) for a in rec.get("attempts") or []})))
 
 
 def _curve(curve: dict | None, name: str) -> dict | None:
@@ -233,8 +239,8 @@ def cell_stats(evaluation: list[tuple[Run, np.ndarray]]) -> Stats | None:
     distinct = distinct_evaluations([np.asarray(x) for _, x in evaluation])
     pooled = np.concatenate(distinct)
     wall: dict[str, tuple[float, int, int]] = {}
-    for dev in sorted({r.device for r in runs}):
-        on = [r for r in runs if r.device == dev]
+    for dev in sorted({r.wall_device for r in runs}):
+        on = [r for r in runs if r.wall_device == dev]
         times = [r.train_wall_s for r in on if r.train_wall_s is not None]
         if times:
             wall[dev] = (float(np.mean(times)), max(r.seeds_together for r in on), max(r.cells_at_once for r in on))
@@ -440,7 +446,8 @@ def device_label(device: str) -> str:
 
 
 def _short_device(device: str) -> str:
-    return "CPU" if device == "cpu" else device.removeprefix("NVIDIA_").split("_")[0]
+    """"NVIDIA_H100_80GB_HBM3" -> "H100"; a run continued on another device names both ("H100 + H200")."""
+    return " + ".join("CPU" if d == "cpu" else d.removeprefix("NVIDIA_").split("_")[0] for d in device.split(" + "))
 
 
 def _paper(text: str | None) -> str:
