@@ -25,7 +25,9 @@ lost machine) continues from its newest checkpoint; `--dry-run` lists what would
 gets its status lines, each named by the cell (at each section's end, and every EVOCTL_STATUS_EVERY seconds).
 `--jobs N` trains N cells at once, a process each (`--cell`: this script for one cell), sharing the GPU and the CPU
 cores that compile: a table ends sooner, and each row records `cells_at_once` beside its wall time (Table 25's
-minutes are measured with `--jobs 1`, or benchmarks/paper_run.py).
+minutes are measured with `--jobs 1`, or benchmarks/paper_run.py). A cell trained over several attempts (continued
+after a cut-off) keeps each attempt's device and cells at once in RUN_DIR/attempts.jsonl; its rows carry that list
+(`attempts`) and the most cells it ever shared the device with.
 
 Runs go in priority order (the most informative first: EvoControl Full State and Target + Proprio, PD Position,
 Direct Torque low frequency, random), each trained in-process and evaluated with the appendix H protocol
