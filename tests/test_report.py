@@ -306,6 +306,7 @@ def test_eval_rho_zero_feeds_zero_actions_and_html_replays_that_episode(runs, re
     from evoctl.cli import main
     from evoctl.control.bilevel import BiLevel
     from evoctl.eval import evaluate
+    from evoctl.runtime.programs import ProgramCache
 
     seen = []
     real = BiLevel.high_level_step
@@ -316,6 +317,8 @@ def test_eval_rho_zero_feeds_zero_actions_and_html_replays_that_episode(runs, re
 
     monkeypatch.setattr(BiLevel, "high_level_step", recording)
     monkeypatch.setattr(evaluate, "_PROGRAMS", weakref.WeakKeyDictionary())  # compiled again, with the recorder
+    # and traced again: the program cache keys programs by evoctl's sources, which the recorder does not change
+    monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: None))
     run_dir, page = runs["evocontrol-full_state-s0"], tmp_path / "zero.html"
     assert main(["eval", str(run_dir), "--rho", "zero", "--json", "--html", str(page)]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

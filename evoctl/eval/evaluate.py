@@ -20,6 +20,8 @@ import numpy as np
 from evoctl.eval.stats import ci95
 from evoctl.learn import ppo
 from evoctl.learn.evocontrol import EvoControl, EvoState, evaluation_keys
+from evoctl.runtime.compile import BackgroundCompiled
+from evoctl.runtime.units import program_key
 
 
 RHOS = ("trained", "random", "zero")  # the high-level actions `evoctl eval --rho` evaluates a low level under
@@ -42,18 +44,23 @@ def ablated_policy(params, obs, key):
     return jnp.where(params > 0, ppo.random_policy(params, obs, key), 0.0)
 
 
-# Compiled evaluation programs, per EvoControl, per what they compute and per high level (`trained`, or `ablated`
-# for the random and zero rho alike): parameters, beta and keys are arguments, so a second call compiles nothing.
+# Compiled evaluation programs, per EvoControl, per what they compute, per high level (`trained`, or `ablated`
+# for the random and zero rho alike) and per batch: parameters, beta and keys are arguments, so a second call
+# compiles nothing. Where a program cache is configured (the CLI configures one), a program's lowered form is
+# stored there too, so a warm `evoctl eval` or `report` skips tracing the episode.
 _PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# The training seed is traced into the initial state only: every seed of a config shares its evaluation programs.
+_UNTRACED_BY_EVALUATION = ("seed", "seeds")
 
 
-def _program(ec: EvoControl, what: str, rho: str, policy, make):
-    """The jitted `make(policy)` for (ec, what, rho's kind), built on first use."""
+def _program(ec: EvoControl, what: str, rho: str, policy, make, batch: int | None = None):
+    """The jitted `make(policy)` for (ec, what, rho's kind, batch), built on first use."""
     programs = _PROGRAMS.setdefault(ec, {})
-    key = (what, "trained" if rho == "trained" else "ablated")
-    if key not in programs:
-        programs[key] = make(policy)
-    return programs[key]
+    kind = "trained" if rho == "trained" else "ablated"
+    if (what, kind, batch) not in programs:
+        key = f"{program_key(ec, _UNTRACED_BY_EVALUATION)} batch={batch}"  # a string: the unit must not hold `ec`
+        programs[what, kind, batch] = BackgroundCompiled(make(policy), f"eval_{what}_{kind}", lambda: key)
+    return programs[what, kind, batch]
 
 
 def policy_and_params(ec: EvoControl, state: EvoState, rho: str = "trained"):
@@ -75,10 +82,10 @@ def evaluate_returns(ec: EvoControl, state: EvoState, episodes: int, seed: int, 
     policy, params = policy_and_params(ec, state, rho)
     beta = ec.final_beta(state, final_alpha or ec.cfg.eval.final_alpha)
     bl = ec.bilevel
-    run = _program(ec, "returns", rho, policy, lambda pol: jax.jit(
-        jax.vmap(lambda k, p, b: bl.episode_return(k, pol, p, b), in_axes=(0, None, None))))
-    keys = np.asarray(episode_keys(seed, episodes))
     batch = min(batch, episodes)
+    run = _program(ec, "returns", rho, policy, lambda pol: jax.jit(
+        jax.vmap(lambda k, p, b: bl.episode_return(k, pol, p, b), in_axes=(0, None, None))), batch)
+    keys = np.asarray(episode_keys(seed, episodes))
     out = []
     for lo in range(0, episodes, batch):
         chunk = keys[lo : lo + batch]

@@ -39,7 +39,8 @@ _TRACED = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "ev
 
 
 class NotExportable(Exception):
-    """This unit's output structure cannot be described (it falls back to plain jit)."""
+    """This unit cannot be stored: its output structure cannot be described, or jax cannot serialise its program
+    (a host callback). It falls back to plain jit."""
 
 
 @lru_cache(maxsize=1)
@@ -174,5 +175,8 @@ def export_flat(jitted, args: tuple, state_treedef: Callable | None) -> Program:
         out_tree.append(tree)
         return out_leaves
 
-    exported = jax.export.export(jax.jit(flat))(*leaves)
+    try:
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+    except NotImplementedError as err:  # a program jax cannot serialise (a host callback: jax.debug.print, say)
+        raise NotExportable(str(err)) from None
     return Program(exported, describe(out_tree[0], arg_treedefs, state_treedef))

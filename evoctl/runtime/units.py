@@ -47,6 +47,19 @@ def populations(cfg) -> tuple[str, ...]:
     return ((RHO,) if cfg.high_level == "pgpe" else ()) + ((BETA,) if beta else ())
 
 
+def program_key(ec: EvoControl, untraced: tuple[str, ...] = ()) -> str:
+    """Everything traced into a config's programs: the config (its service, checkpoint and eval settings are not
+    traced, so a run resumed with other workers or checkpoint settings finds its programs; nor are the config keys
+    `untraced` names), from which `build_bilevel` makes the controller, and the controller's knobs outside the
+    config (its class and unroll, for profiling)."""
+    data = ec.cfg.model_dump(mode="json")
+    for key in ("service", "checkpoint", "eval", *untraced):
+        data.pop(key)
+    bl = ec.bilevel
+    data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
+    return json.dumps(data, sort_keys=True)
+
+
 class Units:
     def __init__(self, ec: EvoControl):
         self.ec = ec
@@ -96,15 +109,7 @@ class Units:
         return BackgroundCompiled(jax.jit(fn), name, self.rho_program_key, rho_state)
 
     def program_key(self) -> str:
-        """Everything traced into the units: the config (its service, checkpoint and eval settings are not traced, so
-        a run resumed with other workers or checkpoint settings finds its programs), from which `build_bilevel` makes
-        the controller, and the controller's knobs outside the config (its class and unroll, for profiling)."""
-        data = self.ec.cfg.model_dump(mode="json")
-        for untraced in ("service", "checkpoint", "eval"):
-            data.pop(untraced)
-        bl = self.ec.bilevel
-        data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
-        return json.dumps(data, sort_keys=True)
+        return program_key(self.ec)
 
     def rho_program_key(self) -> str:
         """`program_key` of rho's units: they never see beta_NN's PPO (`_RhoOnly`, `init_rho`), so its settings are
