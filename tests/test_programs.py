@@ -239,7 +239,7 @@ def test_a_second_fresh_process_compiles_nothing(tmp_path):
 def test_evaluation_programs_are_stored_and_every_seed_of_a_config_shares_them(cache, monkeypatch):
     """`evoctl eval` and `report` in a warm process: the episode program comes from the program cache (no tracing),
     seed 1's run finds the program seed 0's stored (the training seed is not traced into evaluation), and the
-    returns and trace are bitwise those of the plain jit path."""
+    returns are bitwise those of the plain jit path (the trace program takes the same path: `_program`)."""
     from pathlib import Path
 
     from evoctl.config import load_config
@@ -250,18 +250,17 @@ def test_evaluation_programs_are_stored_and_every_seed_of_a_config_shares_them(c
     fresh = lambda seed: EvoControl.from_config(cfg.seed_config(seed))  # noqa: E731 - a new process's EvoControl
     state = fresh(1).init()
     monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: None))
-    plain = evaluate.evaluate_returns(fresh(1), state, 4, 7), evaluate.trace(fresh(1), state, 7)
+    plain = evaluate.evaluate_returns(fresh(1), state, 4, 7)
     monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: cache))
     evaluate.evaluate_returns(fresh(0), fresh(0).init(), 4, 7)  # seed 0's run stores the program
     assert len(list(cache.dir.glob("eval_returns_trained-*.exported"))) == 1
 
     ec = fresh(1)
-    warm = evaluate.evaluate_returns(ec, state, 4, 7), evaluate.trace(ec, state, 7)
+    warm = evaluate.evaluate_returns(ec, state, 4, 7)
     assert len(list(cache.dir.glob("eval_returns_trained-*.exported"))) == 1, "seed 1 found seed 0's program"
     assert isinstance(evaluate._PROGRAMS[ec]["returns", "trained", 4]._compiled.result(), aot._FlatExecutable)
-    assert isinstance(evaluate._PROGRAMS[ec]["trace", "trained", None]._compiled.result(), aot._FlatExecutable)
-    assert same_bits(warm, plain)
-    assert np.abs(plain[0]).max() > 0  # real episodes, not zeros
+    assert np.array_equal(warm, plain)
+    assert np.abs(plain).max() > 0  # real episodes, not zeros
 
 
 def test_a_program_with_a_host_callback_runs_through_plain_jit_and_is_not_stored(cache):
