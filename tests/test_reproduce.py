@@ -40,13 +40,16 @@ def rows(out: Path) -> list[dict]:
 def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsys):
     """The cell's group stopped after 5 units (SIGTERM's path: the last unit checkpointed), then the script: it goes
     on from unit 5 (a group resumed is the uninterrupted group bitwise: tests/test_seeds.py) and writes each seed's
-    row. A third call finds every seed measured and trains nothing."""
+    row. A third call finds every seed measured and trains nothing. The first attempt is recorded as one made beside
+    3 other cells (`--jobs 4`): the rows report both attempts and the most cells the cell shared the device with."""
     cfg = load_config(None, reproduce["BUDGETS"]["tiny"] + ["env=reacher1d", "method=evocontrol",
                                                             "variant=full_state", f"seeds={SEEDS}"])
     asked = iter(range(1000))
+    run_dir = tmp_path / "runs-tiny" / f"{CELL}-s{'-'.join(map(str, SEEDS))}"
+    group = RunGroup.create(run_dir, cfg)
+    reproduce["record_attempt"](run_dir, 4, None)
     with pytest.raises(Interrupted):
-        RunGroup.create(tmp_path / "runs-tiny" / f"{CELL}-s{'-'.join(map(str, SEEDS))}", cfg).train(
-            should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
+        group.train(should_stop=lambda: signal.SIGTERM if next(asked) >= 5 else None)
     capsys.readouterr()
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
     out, err = capsys.readouterr()
@@ -59,22 +62,13 @@ def test_a_cut_off_cell_continues_from_its_checkpoint(reproduce, tmp_path, capsy
     assert len({json.dumps(r["returns"]) for r in cut}) == len(SEEDS)  # a different evaluation each seed
     for r in cut:
         assert len(r["returns"]) == len(r["alpha_zero"]["returns"]) == 8  # eval.episodes, and again at alpha = 0
-        assert r["resumed_after_s"] > 0 and r["seeds_together"] == len(SEEDS) and r["cells_at_once"] == 1
-        # the first attempt trained outside reproduce.py: the record starts at the attempt that continued it
-        assert r["attempts"] == [{"device": "cpu", "cells_at_once": 1, "from_s": r["resumed_after_s"]}]
+        assert r["resumed_after_s"] > 0 and r["seeds_together"] == len(SEEDS) and r["cells_at_once"] == 4
+        assert r["attempts"] == [{"device": "cpu", "cells_at_once": 4, "from_s": 0.0},
+                                 {"device": "cpu", "cells_at_once": 1, "from_s": r["resumed_after_s"]}]
         # every unit of the run, the first attempt's 5 among them: K = 4 sections, 4 x 2 updates, 3 x 2 generations
         assert (r["loop"]["ppo_count"], r["loop"]["es_count"]) == (8, 6)
     assert reproduce["main"]([*ARGS, "--out", str(tmp_path)]) == 0
     assert capsys.readouterr().out.count("skip (measured)") == len(SEEDS) == len(rows(tmp_path))
-
-
-def test_each_attempt_at_a_cell_is_recorded_in_its_run_dir(reproduce, tmp_path):
-    """A cell cut off beside 3 others and continued alone: both attempts, in order (its rows report the most cells
-    it shared the device with)."""
-    first = reproduce["record_attempt"](tmp_path, 4, None)
-    both = reproduce["record_attempt"](tmp_path, 1, 250.0)
-    assert first == [{"device": "cpu", "cells_at_once": 4, "from_s": 0.0}]
-    assert both == first + [{"device": "cpu", "cells_at_once": 1, "from_s": 250.0}]
 
 
 def test_unfinished_cells_are_packed_with_the_checkpoint_every_seed_has(tmp_path):

@@ -85,11 +85,7 @@ class Run:
     returns: np.ndarray | None
     zero: np.ndarray | None
     curve: dict | None = None  # the periodic evaluation during training (`io.metrics.read_curve`'s keys), if any
-    wall_device: str = ""  # where train_wall_s was spent: "A + B" for a run continued on another device
-
-    def __post_init__(self):
-        if not self.wall_device:
-            object.__setattr__(self, "wall_device", self.device)
+    wall_device: str = ""  # where train_wall_s was spent: `device`, or "A + B" for a run continued on another one
 
 
 @dataclass
@@ -163,13 +159,14 @@ def _run(rec: dict, name: str, seed: int, method: str) -> Run:
     zero = main if zero_main else None
     if method == "evocontrol" and rec.get("alpha_zero") and zero is None:
         zero = _returns(rec["alpha_zero"]["returns"], f"{name} alpha_zero")
-    return Run(name=name, seed=seed, device=str(rec.get("device", "unknown")),
+    device = str(rec.get("device", "unknown"))
+    return Run(name=name, seed=seed, device=device,
               train_wall_s=float(rec["train_wall_s"]) if rec.get("train_wall_s") is not None else None,
               seeds_together=int(rec.get("seeds_together") or 1),
               cells_at_once=int(rec.get("cells_at_once") or 1),
               alpha=None if zero_main or rec.get("alpha") is None else float(rec["alpha"]),
               returns=None if zero_main else main, zero=zero, curve=_curve(rec.get("curve"), name),
-              wall_device=" + ".join(sorted({str(a["device"]) for a in rec.get("attempts") or []})))
+              wall_device=" + ".join(sorted({str(a["device"]) for a in rec.get("attempts") or []})) or device)
 
 
 def _curve(curve: dict | None, name: str) -> dict | None:
