@@ -32,7 +32,9 @@
 #                                             # files over 15 MiB (RUNS_IN=those files, separated by spaces, in a
 #                                             # later part R, continues them); CACHE_OUT=1 packs JAX's compilation
 #                                             # cache to OUT/jax-cache.tar.gz (split likewise), CACHE_IN=those
-#                                             # files unpacks it first (its size is printed either way)
+#                                             # files unpacks it first (its size is printed either way); on a
+#                                             # machine still warm from an earlier part R, that part's cells and
+#                                             # rows (OUT's jsonl holds them too) are kept under /tmp/evoctl-runs
 #   bash benchmarks/gpu_benchmarks.sh E OUT   # EvoControl at section boundaries: section_boundary.py --budget paper
 #                                             # (BOUNDARY_ARGS, default --envs ant --inits network --steps after_es
 #                                             # before_es --obs-norms none first_es), one cell at a time, each
@@ -186,6 +188,9 @@ G)
   ;;
 R)
   cp benchmarks/results/reproduce-paper-*.jsonl "$out"/  # skipped cells; this device's new rows append to its own
+  # A warm machine's rows from an earlier part R (kept in $runs/rows) that the committed files do not hold yet:
+  # without them a cell finished there would be trained again, or packed as unfinished.
+  if [ -d "$runs/rows" ]; then python3 benchmarks/pack_runs.py --merge-rows "$runs/rows" "$out"; fi
   tables=$runs/tables
   mkdir -p "$tables"
   # shellcheck disable=SC2086  # RUNS_IN is a list of archives
@@ -200,6 +205,7 @@ R)
   # shellcheck disable=SC2086  # REPRODUCE_ARGS is a list of arguments
   timeout $(( $(left) - 30 )) python3 benchmarks/reproduce.py --budget paper --out "$out" --runs-dir "$tables" \
     ${REPRODUCE_ARGS:---table 3} 2>&1 | tee "$out/reproduce.out"
+  mkdir -p "$runs/rows" && cp "$out"/reproduce-paper-*.jsonl "$runs/rows"/
   python3 benchmarks/pack_runs.py "$tables" "$out" "$out"
   echo "compilation cache: $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) in" \
     "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files"

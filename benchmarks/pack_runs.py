@@ -7,6 +7,7 @@ files over 16 MiB) is split into unfinished-<cell dir>.tar.gz.part00, .part01, .
 
     python benchmarks/pack_runs.py RUNS_DIR RESULTS_DIR OUT_DIR   # writes OUT_DIR/unfinished-<cell dir>.tar.gz
     python benchmarks/pack_runs.py --split ARCHIVE                  # splits any other file the same way
+    python benchmarks/pack_runs.py --merge-rows KEPT_DIR RESULTS_DIR  # appends KEPT_DIR's rows RESULTS_DIR lacks
 
 A cell (RUNS_DIR/<cell>-s<seeds>/) is finished when each of its seeds has a row in one of RESULTS_DIR's
 reproduce-*.jsonl files. Unpack each with `tar -xzf ARCHIVE -C RUNS_DIR` (split ones with
@@ -57,6 +58,24 @@ def files_to_keep(cell_dir: Path, seeds: list[int]) -> list[Path]:
     return [p for p in sorted(cell_dir.rglob("*")) if p.is_file() and (p.parent.name != "checkpoints" or p in keep)]
 
 
+def merge_rows(kept: Path, results: Path) -> int:
+    """Appends to each RESULTS reproduce-*.jsonl the rows of KEPT's file of the same name that it lacks (by row
+    name), and copies a KEPT file it has no counterpart for: a machine's rows from an earlier command, which the
+    committed files may not hold yet. Without them a cell finished there would be trained again, or packed as
+    unfinished. Returns the number of rows added."""
+    added = 0
+    for kept_file in sorted(kept.glob("reproduce-*.jsonl")):
+        target = results / kept_file.name
+        text = target.read_text() if target.exists() else ""
+        have = {json.loads(line)["name"] for line in text.splitlines() if line.strip()}
+        new = [line for line in kept_file.read_text().splitlines()
+               if line.strip() and json.loads(line)["name"] not in have]
+        if new:
+            target.write_text(text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(new) + "\n")
+            added += len(new)
+    return added
+
+
 def split(path: Path, part_bytes: int) -> list[Path]:
     """PATH itself when it fits in part_bytes, else PATH.part00, .part01, ... (each at most part_bytes) in its place."""
     if path.stat().st_size <= part_bytes:
@@ -78,7 +97,16 @@ def main(argv=None) -> int:
     ap.add_argument("--part-mib", type=float, default=15.0, help="split archives larger than this (MiB)")
     ap.add_argument("--split", type=Path, metavar="ARCHIVE",
                     help="only split ARCHIVE in place, as the cells' archives are (e.g. a compilation cache's)")
+    ap.add_argument("--merge-rows", type=Path, metavar="KEPT_DIR",
+                    help="only append KEPT_DIR's rows that the jsonl files in RESULTS_DIR (the first argument) lack")
     args = ap.parse_args(argv)
+    if args.merge_rows is not None:
+        results_dir = args.runs  # the one positional argument this mode takes
+        if not args.merge_rows.is_dir() or results_dir is None or not results_dir.is_dir():
+            print("pack_runs.py: --merge-rows KEPT_DIR RESULTS_DIR: both must be folders", file=sys.stderr)
+            return 2
+        print(f"rows kept from an earlier command: {merge_rows(args.merge_rows, results_dir)} added")
+        return 0
     if args.split is not None:
         if not args.split.is_file():
             print(f"pack_runs.py: --split: {args.split}: no such file", file=sys.stderr)

@@ -136,3 +136,27 @@ def test_split_alone_cuts_any_file_into_parts_that_join_back(tmp_path):
     assert b"".join(p.read_bytes() for p in parts) == payload
     assert pack(["--split", str(small), "--part-mib", "1"]) == 0 and small.read_bytes() == b"fits"
     assert pack(["--split", str(tmp_path / "nowhere")]) == 2
+
+
+def test_rows_kept_from_an_earlier_command_are_added_once_to_the_committed_ones(tmp_path):
+    """Part R on a warm machine: the rows its earlier command wrote (kept beside the runs) that the committed jsonl
+    lacks are appended, each row once, so a cell finished then is neither trained again nor packed as unfinished; a
+    kept file with no committed counterpart (a new device) is copied."""
+    pack = runpy.run_path(str(ROOT / "benchmarks" / "pack_runs.py"), run_name="pack_runs")["main"]
+    kept, results = tmp_path / "kept", tmp_path / "results"
+    kept.mkdir(), results.mkdir()
+    rows = lambda *names: "".join(json.dumps({"name": n, "mean_return": len(n)}) + "\n" for n in names)  # noqa: E731
+    (results / "reproduce-paper-H100.jsonl").write_text(rows("t3-ant-pd_position-s0", "t3-ant-pd_position-s1"))
+    (kept / "reproduce-paper-H100.jsonl").write_text(rows("t3-ant-pd_position-s0", "t3-ant-pd_position-s1",
+                                                          "t3-ant-pd_delta-s0"))
+    (kept / "reproduce-paper-H200.jsonl").write_text(rows("t3-hopper-random-s0"))
+    assert pack(["--merge-rows", str(kept), str(results)]) == 0
+    assert pack(["--merge-rows", str(kept), str(results)]) == 0  # a second time adds nothing
+    assert (results / "reproduce-paper-H100.jsonl").read_text() == rows(
+        "t3-ant-pd_position-s0", "t3-ant-pd_position-s1", "t3-ant-pd_delta-s0")
+    assert (results / "reproduce-paper-H200.jsonl").read_text() == rows("t3-hopper-random-s0")
+    runs = tmp_path / "runs"
+    (runs / "t3-ant-pd_delta-s0" / "s0").mkdir(parents=True)
+    assert pack([str(runs), str(results), str(tmp_path / "out")]) == 0
+    assert not (tmp_path / "out").exists()  # the kept row marks the cell finished: nothing packed
+    assert pack(["--merge-rows", str(tmp_path / "nowhere"), str(results)]) == 2
