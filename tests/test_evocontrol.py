@@ -53,7 +53,7 @@ def test_alpha_schedule():
     assert float(schedule("method=pd_position").alpha(0)) == 1.0
 
 
-def test_under_before_es_ppo_keeps_the_blend_the_last_es_evolved(es_state):
+def test_under_before_es_ppo_keeps_the_blend_the_last_es_evolved(units, es_state):
     """`es.alpha_step: before_es` (line 21's beta, built before line 22 steps alpha): section k's PPO acts with
     alpha_{k-1}, the blend section k-1's ES evolved beta_NN at, and its ES steps to alpha_k; the default steps alpha
     at the section's start, so PPO meets each new alpha first. The ES phases and the final controller are the same."""
@@ -70,24 +70,25 @@ def test_under_before_es_ppo_keeps_the_blend_the_last_es_evolved(es_state):
     assert float(default.end_section(es_state, True, False).alpha) == pytest.approx(1 - 2 / K)
     assert np.array_equal(before.end_section(started, True, False).alpha, started.alpha)
     # Section 0 (alpha = 1, no ES) hands section 1's PPO alpha = 1 under before_es.
-    at_start = before.init_rho()
+    at_start = units.init()  # the compiled initial state (alpha_step plays no part in it; init_rho run eagerly, its
+    # env resets compile op by op, costs 40 s of CPU)
     assert float(before.end_section(at_start, False, False).alpha) == 1.0
 
 
-def test_init_center_zeros_starts_pgpe_at_zero_and_ppo_from_the_network():
+def test_init_center_zeros_starts_pgpe_at_zero_and_ppo_from_the_network(units):
     """`es.init_center: zeros` (EvoJAX's PGPE without initial parameters): PGPE's centre and beta_NN start at 0, so
     the centre's command is the middle of the actuator range; beta_NN's PPO (J.1) keeps flax's initialisers."""
     zeros = EvoControl.from_config(tiny("es.init_center=zeros"))
-    state = zeros.init_rho()
+    state = jax.jit(zeros.init_rho)()
     assert not np.any(np.asarray(state.beta_flat)) and not np.any(np.asarray(state.pgpe.center))
     beta, joints = zeros.bilevel.beta, zeros.bilevel.beta.joints
     obs = jnp.ones(beta.input_size)
     e = jnp.ones(joints.n)
     middle = (np.asarray(joints.ctrl_low) + np.asarray(joints.ctrl_high)) / 2
     assert np.allclose(beta.command(beta.unravel(state.beta_flat), obs, e, e), middle)
-    network = EvoControl.from_config(tiny()).init_rho()
+    network = units.init()  # tiny()'s init_rho, compiled
     assert np.any(np.asarray(network.beta_flat))
-    j1 = EvoControl.from_config(tiny("es.init_center=zeros", "low_level=ppo")).init_rho()
+    j1 = jax.jit(EvoControl.from_config(tiny("es.init_center=zeros", "low_level=ppo")).init_rho)()
     assert np.array_equal(np.asarray(j1.beta_flat), np.asarray(network.beta_flat))
 
 
@@ -98,8 +99,9 @@ def test_obs_norm_takes_the_pd_statistics_once_and_beta_nn_reads_standardised_in
     ec = EvoControl.from_config(tiny("es.obs_norm=first_es"))
     bl, G, steps = ec.bilevel, ec.bilevel.G, ec.bilevel.episode_steps
     start_es = jax.jit(ec.start_es)
-    assert float(ec.init_rho().beta_norm.count) == 0
-    at_one = start_es(ec.init_rho())  # section 0: alpha = 1 evolves nothing, no statistics yet
+    initial = jax.jit(ec.init_rho)()
+    assert float(initial.beta_norm.count) == 0
+    at_one = start_es(initial)  # section 0: alpha = 1 evolves nothing, no statistics yet
     assert float(at_one.beta_norm.count) == 0
     before = es_state.replace(phase=jnp.zeros((), jnp.int32), beta_norm=InputNorm.empty(bl.beta.input_size))
     norm = start_es(before).beta_norm
