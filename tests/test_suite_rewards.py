@@ -110,9 +110,10 @@ def test_ppo_sees_a_termination_as_terminal_and_earns_nothing_after_it(tipping_p
     bl, _, rewards, done = tipping_pendulum
     d = int(np.argmax(done > 0))
     hl = HighLevelEnv(bl)
-    start = bl.init(jax.random.PRNGKey(99))
+    # Compiled, not run eagerly: an MJX reset run op by op compiles each of its hundreds of ops on its own.
+    start = jax.jit(bl.init)(jax.random.PRNGKey(99))
     step = jax.jit(lambda s: hl.step(s, jnp.ones(1), bl.no_beta(), start))
-    state = hl.reset(jax.random.split(jax.random.PRNGKey(0), 1)[0])
+    state = jax.jit(hl.reset)(jax.random.split(jax.random.PRNGKey(0), 1)[0])
     for h in range(d // bl.G + 1):
         state = step(state)
         assert bool(state.terminated) == (h == d // bl.G) and not bool(state.truncated)
