@@ -28,10 +28,14 @@ CELL_DIR = re.compile(r"^(?P<cell>.+)-s(?P<seeds>\d+(?:-\d+)*)$")
 CHECKPOINT = re.compile(r"^ckpt-(\d+)\.parquet$")
 
 
+def row_names(text: str) -> set[str]:
+    return {json.loads(line)["name"] for line in text.splitlines() if line.strip()}
+
+
 def measured_rows(results: Path) -> set[str]:
     names = set()
     for path in results.glob("reproduce-*.jsonl"):
-        names |= {json.loads(line)["name"] for line in path.read_text().splitlines() if line.strip()}
+        names |= row_names(path.read_text())
     return names
 
 
@@ -67,9 +71,8 @@ def merge_rows(kept: Path, results: Path) -> int:
     for kept_file in sorted(kept.glob("reproduce-*.jsonl")):
         target = results / kept_file.name
         text = target.read_text() if target.exists() else ""
-        have = {json.loads(line)["name"] for line in text.splitlines() if line.strip()}
-        new = [line for line in kept_file.read_text().splitlines()
-               if line.strip() and json.loads(line)["name"] not in have]
+        have = row_names(text)
+        new = [line for line in kept_file.read_text().splitlines() if line.strip() and json.loads(line)["name"] not in have]
         if new:
             target.write_text(text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(new) + "\n")
             added += len(new)

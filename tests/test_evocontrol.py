@@ -70,8 +70,9 @@ def test_under_before_es_ppo_keeps_the_blend_the_last_es_evolved(units, es_state
     assert float(default.end_section(es_state, True, False).alpha) == pytest.approx(1 - 2 / K)
     assert np.array_equal(before.end_section(started, True, False).alpha, started.alpha)
     # Section 0 (alpha = 1, no ES) hands section 1's PPO alpha = 1 under before_es.
-    at_start = units.init()  # the compiled initial state (alpha_step plays no part in it; init_rho run eagerly, its
-    # env resets compile op by op, costs 40 s of CPU)
+    # tiny()'s initial state, compiled: alpha_step plays no part in it, and init_rho run eagerly compiles its env
+    # resets op by op (about 40 s of CPU)
+    at_start = units.init()
     assert float(before.end_section(at_start, False, False).alpha) == 1.0
 
 
