@@ -39,7 +39,7 @@ def test_mjx_agrees_with_native_mujoco(reacher):
     t = np.arange(steps) * 0.002
     ctrl = (0.3 * np.sin(2 * np.pi * 1.5 * t) + 0.1 * np.sign(np.sin(2 * np.pi * 4.0 * t))).astype(np.float32)
 
-    state = reacher.reset(jax.random.PRNGKey(7))
+    state = jax.jit(reacher.reset)(jax.random.PRNGKey(7))
 
     def body(s, u):
         s = reacher.step(s, u[None])
@@ -136,10 +136,10 @@ def test_reacher_reset_ranges(reacher):
 
 
 def test_reacher_reward_is_tip_distance(reacher):
-    state = reacher.reset(jax.random.PRNGKey(3))
+    state = jax.jit(reacher.reset)(jax.random.PRNGKey(3))
     q, goal = float(state.obs[0]), float(state.info["goal"])
     expected = -((0.11 * np.cos(q) - 0.11 * np.cos(goal)) ** 2 + (0.11 * np.sin(q) - 0.11 * np.sin(goal)) ** 2)
-    state = reacher.step(state, jnp.zeros(1))
+    state = jax.jit(reacher.step)(state, jnp.zeros(1))
     q1 = float(state.obs[0])
     expected = -((0.11 * np.cos(q1) - 0.11 * np.cos(goal)) ** 2 + (0.11 * np.sin(q1) - 0.11 * np.sin(goal)) ** 2)
     assert float(state.reward) == pytest.approx(expected, abs=1e-6)
@@ -170,7 +170,7 @@ def test_fixed_goal_option():
     from evoctl.envs import Reacher1D
 
     env = Reacher1D(fixed_goal=True)
-    s = env.reset(jax.random.PRNGKey(11))
+    s = jax.jit(env.reset)(jax.random.PRNGKey(11))
     assert float(s.obs[0]) == 0.0 and float(s.info["goal"]) == pytest.approx(np.pi / 2)
 
 
@@ -188,7 +188,7 @@ def test_safety_contact_force_and_penalty():
     from evoctl.envs import SafetyReacher
 
     env = SafetyReacher(obstacle_prob=1.0)
-    state = env.reset(jax.random.PRNGKey(5))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(5))
     assert float(state.obs[4]) == 0.0
 
     def body(s, _):
@@ -208,7 +208,7 @@ def test_safety_without_obstacle_reaches_goal_freely():
     from evoctl.envs import SafetyReacher
 
     env = SafetyReacher(obstacle_prob=0.0)
-    state = env.reset(jax.random.PRNGKey(5))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(5))
 
     def body(s, _):
         s = env.step(s, jnp.ones(1) * 0.5)
@@ -247,7 +247,7 @@ def test_safety_reacher_limit_impact_agrees_with_native_mujoco():
     from evoctl.envs import SafetyReacher
 
     env = SafetyReacher(obstacle_prob=0.0)
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     ctrl = np.concatenate([-np.ones(200), np.ones(300)]).astype(np.float32)
 
     def body(s, u):

@@ -103,7 +103,7 @@ def test_an_ended_episode_goes_on_from_a_fresh_one_drawn_with_the_envs_own_key(s
     continues its episode; the last one continues from `init` of the key that step splits off the env's key."""
     env, bilevel, beta = setup["env"], setup["bilevel"], setup["beta"]
     steps = -(-bilevel.episode_steps // bilevel.G)  # 63: the last one runs the 8 low-level steps that remain
-    state = env.reset(jax.random.PRNGKey(3))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))  # compiled: run eagerly, a reset compiles op by op
     starts = jax.jit(lambda k: jax.vmap(bilevel.init)(env.episode_keys(k, steps)))(state.key)
     step = jax.jit(env.step)
     action, rewards = jnp.full((env.action_size,), 0.3), 0.0

@@ -82,7 +82,7 @@ def test_mjx_agrees_with_native_mujoco_on_suite_envs(name, kp, amp, freq, tol, m
         s = env.step(s, u)
         return s, (s.pipeline_state.qpos, s.pipeline_state.ctrl, u)
 
-    state = env.reset(jax.random.PRNGKey(3))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))  # compiled: an eager MJX reset compiles each op on its own
     t0 = time.perf_counter()
     _, (q_mjx, ctrl_mjx, u_mjx) = jax.device_get(jax.jit(lambda s, c: jax.lax.scan(body, s, c))(state, targets))
     mjx_s = time.perf_counter() - t0
