@@ -72,7 +72,8 @@ def merge_rows(kept: Path, results: Path) -> int:
         target = results / kept_file.name
         text = target.read_text() if target.exists() else ""
         have = row_names(text)
-        new = [line for line in kept_file.read_text().splitlines() if line.strip() and json.loads(line)["name"] not in have]
+        new = [line for line in kept_file.read_text().splitlines()
+               if line.strip() and json.loads(line)["name"] not in have]
         if new:
             target.write_text(text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(new) + "\n")
             added += len(new)
