@@ -24,8 +24,9 @@ from evoctl.control.bilevel import HighLevelEnv  # noqa: E402
 from evoctl.control.methods import build_bilevel  # noqa: E402
 from evoctl.learn import ppo as P  # noqa: E402
 
-# The small budget: 64 envs x 16 high-level steps per update, 146 updates (~150k high-level steps).
-PPO_SMALL = {"num_envs": 64, "num_steps": 16, "num_minibatches": 4, "total_steps": 150_000}
+# The small budget: 64 envs x 16 high-level steps per update, 87 updates (~90k high-level steps): trained -4.8 against
+# the bar of -13.3 (random -24.6, the PD law on the true goal -2.0); 150k reached -3.1 at 1.7x the compute.
+PPO_SMALL = {"num_envs": 64, "num_steps": 16, "num_minibatches": 4, "total_steps": 90_000}
 EVAL_EPISODES = 64
 
 
