@@ -137,8 +137,7 @@ def test_reacher_reset_ranges(reacher):
 
 def test_reacher_reward_is_tip_distance(reacher):
     state = jax.jit(reacher.reset)(jax.random.PRNGKey(3))
-    q, goal = float(state.obs[0]), float(state.info["goal"])
-    expected = -((0.11 * np.cos(q) - 0.11 * np.cos(goal)) ** 2 + (0.11 * np.sin(q) - 0.11 * np.sin(goal)) ** 2)
+    goal = float(state.info["goal"])
     state = jax.jit(reacher.step)(state, jnp.zeros(1))
     q1 = float(state.obs[0])
     expected = -((0.11 * np.cos(q1) - 0.11 * np.cos(goal)) ** 2 + (0.11 * np.sin(q1) - 0.11 * np.sin(goal)) ** 2)
