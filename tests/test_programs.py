@@ -248,11 +248,13 @@ def test_evaluation_programs_are_stored_and_every_seed_of_a_config_shares_them(c
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml", [])
     fresh = lambda seed: EvoControl.from_config(cfg.seed_config(seed))  # noqa: E731 - a new process's EvoControl
-    state = fresh(1).init()
+    # Compiled: run eagerly, init is hundreds of one-op compiles (docs/performance.md 4.7). Seed 0's evaluation is
+    # given seed 1's initial state: the state is the program's input, and only the program is under test.
+    state = jax.jit(fresh(1).init)()
     monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: None))
     plain = evaluate.evaluate_returns(fresh(1), state, 4, 7)
     monkeypatch.setattr(ProgramCache, "default", classmethod(lambda cls: cache))
-    evaluate.evaluate_returns(fresh(0), fresh(0).init(), 4, 7)  # seed 0's run stores the program
+    evaluate.evaluate_returns(fresh(0), state, 4, 7)  # seed 0's run stores the program
     assert len(list(cache.dir.glob("eval_returns_trained-*.exported"))) == 1
 
     ec = fresh(1)
