@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -148,12 +149,13 @@ def test_eval_final_alpha_zero_is_beta_nn_alone_and_section_the_last_sections_bl
     section = evaluate_returns(ec, state, 8, 5, final_alpha="section")
     zero = evaluate_returns(ec, state, 8, 5, final_alpha="zero")
     assert float(state.alpha) == 0.25 and np.array_equal(section, evaluate_returns(ec, state, 8, 5))
+    policy, params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    # alpha an argument, not a constant: one compile serves both controllers
+    direct = jax.jit(jax.vmap(lambda k, beta: ec.bilevel.episode_return(k, policy, params, beta), in_axes=(0, None)))
     for alpha, got in ((state.alpha, section), (np.float32(0.0), zero)):
-        beta = BetaParams(state.beta_flat, alpha)
-        policy, params = ec.ppo.policy(deterministic=True), ec.ppo.policy_params(state.ppo)
-        keys = jax.random.split(jax.random.PRNGKey(5), 8)
-        direct = jax.jit(jax.vmap(lambda k: ec.bilevel.episode_return(k, policy, params, beta)))(keys)
-        np.testing.assert_allclose(got, np.asarray(direct), rtol=1e-5)  # another compile: float32 rounding
+        beta = BetaParams(state.beta_flat, jnp.asarray(alpha, jnp.float32))
+        np.testing.assert_allclose(got, np.asarray(direct(keys, beta)), rtol=1e-5)  # another compile: float32 rounding
     assert not np.allclose(section, zero)
     assert main(["eval", str(trained_run), "--episodes", "8", "--json", "--final-alpha", "zero"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
