@@ -197,7 +197,7 @@ def test_ray_workers_give_a_groups_in_process_bits(cfg, uninterrupted, tmp_path)
     ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False)
     try:
         # Two workers, each scoring a share of every generation's population for all seeds at once (how the
-        # count itself changes nothing is tests/test_service.py's 1-2-3 workers test).
+        # count itself changes nothing is tests/test_service.py's one-and-three workers test).
         pool = ESWorkerPool(cfg, workers=2)
         learner = RemoteLearner(cfg, gpu=False)
         try:

@@ -286,10 +286,12 @@ def test_gpu_workers_start_after_the_first_has_compiled(cfg, cluster):
             pool.close()
 
 
-def test_one_two_three_workers_give_the_in_process_bits(cfg, reference, cluster, pool, learner, tmp_path):
+def test_one_and_three_workers_give_the_in_process_bits(cfg, reference, cluster, pool, learner, tmp_path):
+    """One worker scoring the whole population, and three on two nodes (a slice each); two workers, and counts
+    changing mid-run, are the load test's."""
     _, nodes = cluster
     service = RayExecutor(pool, learner)
-    for n in (1, 2, 3):
+    for n in (1, 3):
         pool.scale(n)
         assert pool.wait_ready(n, READY_S) == n
         run = Run.create(tmp_path / f"w{n}", cfg)
@@ -297,7 +299,7 @@ def test_one_two_three_workers_give_the_in_process_bits(cfg, reference, cluster,
         assert es_metric(run.dir, "workers") == [n] * 6  # 3 evolving sections x 2 generations, all n used
         assert es_metric(run.dir, "bytes_from_workers") == [4.0 * cfg.es.pop_size] * 6  # float32 fitness only
         assert min(es_metric(run.dir, "bytes_to_workers")) > 0
-        if n == 2:  # SPREAD: one on each node
+        if n == 3:  # SPREAD: both nodes used
             assert {w["node_id"] for w in pool.worker_info()} == {node.node_id for node in nodes}
 
 
