@@ -113,6 +113,23 @@ def test_round_trip_flat_and_schema(tmp_path):
     assert t.schema.metadata[b"evoctl.format_version"] == b"1"
     n_leaves = sum(len(jax.tree_util.tree_leaves(g)) for g in groups.values())
     assert t.num_rows == n_leaves
+    meta_pq = pq.ParquetFile(path).metadata  # every column chunk zstd (docs/checkpoint-format.md § 1)
+    assert {meta_pq.row_group(r).column(c).compression for r in range(meta_pq.num_row_groups)
+            for c in range(meta_pq.num_columns)} == {"ZSTD"}
+
+
+def test_a_snappy_checkpoint_still_loads(tmp_path):
+    """Checkpoints written before zstd (pyarrow's default codec, snappy) load to the same arrays."""
+    groups = _groups()
+    path = save_checkpoint(tmp_path / "c.parquet", groups, META)
+    old = tmp_path / "snappy.parquet"
+    pq.write_table(pq.read_table(path), old, compression="snappy")
+    assert pq.ParquetFile(old).metadata.row_group(0).column(0).compression == "SNAPPY"
+    (new_flat, new_meta), (old_flat, old_meta) = load_checkpoint(path), load_checkpoint(old)
+    assert new_meta == old_meta and set(new_flat) == set(old_flat)
+    for group in new_flat:
+        for leaf, value in new_flat[group].items():
+            assert value.dtype == old_flat[group][leaf].dtype and value.tobytes() == old_flat[group][leaf].tobytes()
 
 
 def test_typed_prng_key_and_empty_group(tmp_path):

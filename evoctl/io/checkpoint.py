@@ -320,7 +320,10 @@ def _build_table(groups: Mapping[str, Any], metadata: Mapping[str, Any]) -> pa.T
 def save_checkpoint(path: str | os.PathLike, groups: Mapping[str, Any], metadata: Mapping[str, Any]) -> Path:
     """Atomically write `groups` (name -> pytree) and JSON `metadata` to `path`."""
     table = _build_table(groups, metadata)
-    return atomic_write_table(path, table)
+    # zstd rather than pyarrow's default snappy: a Humanoid checkpoint (mostly PPO's env states as mjx.Data, many
+    # of its arrays mostly zeros) is 14.6 MB instead of 17.7, and pyarrow reads it in 0.06 s instead of 0.31
+    # (2-core CPU); any Parquet reader decompresses it, and older snappy checkpoints read as before.
+    return atomic_write_table(path, table, compression="zstd", compression_level=3)
 
 
 def _err(path: Path, msg: str) -> CheckpointError:
