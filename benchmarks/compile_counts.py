@@ -2,7 +2,8 @@
 work (compiles and their seconds) rather than by a stopwatch on a machine whose speed drifts.
 
     EVOCTL_JAX_CACHE=$(mktemp -d) PYTHONPATH=benchmarks python -m pytest -q -p compile_counts
-    python benchmarks/compile_counts.py [OUT]      # the summary: by file, by test, names compiled more than once
+    python benchmarks/compile_counts.py [OUT]      # the summary: by file, by test, and programs one test compiled
+                                                    # more than 3 times
 
 Each pytest process (each xdist worker) writes OUT.<worker> (OUT: $COMPILE_COUNTS_OUT, default compile-counts.tsv),
 one line per compile: test id, program name, seconds, from JAX's "Finished XLA compilation" log line (a persistent
