@@ -362,7 +362,7 @@ def test_checkpoints_are_written_while_training_goes_on(tmp_path, uninterrupted,
     final = run.train(progress=lambda info: next_unit_ran.set())
     assert len(overlapped) > 3 and all(overlapped), "each write overlapped the unit after it"
     u = run.units
-    units = u.init, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
+    units = u.init.unit, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
     assert [u.jitted._cache_size() for u in units] == [0] * 5, "nothing went through jit"
     started = {id(f) for f in run.units._background}
     assert all(id(u._compiled) in started for u in units), "the loop ran the background-compiled units"

@@ -154,10 +154,19 @@ def test_evocontrol_units_load_from_disk_in_a_new_process_with_the_same_bits(cac
     # A loaded program is the very module the exporting process compiled: JAX's cache serves every compile.
     assert lookups["asked"] >= 5 and lookups["served"] == lookups["asked"], lookups
     u = second_units
-    units = u.init, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
+    units = u.init.unit, u.ppo_episode_starts, u.ppo_step, u.evaluate_chunk, u.tell
     assert all(isinstance(u._compiled.result(), aot._FlatExecutable) for u in units)
     assert same_bits(first, second)
     assert np.unique(np.asarray(first[2])).size > 1, "members differ at alpha = 0.5: a real generation was compared"
+
+    # Another training seed of the config: its seed is the initial state's input, so it finds seed 0's programs.
+    other = EvoControl.from_config(cfg.seed_config(1), build_bilevel(cfg))
+    third_units = Units(other)
+    with persistent_cache_lookups() as lookups:
+        third = run_units(third_units)
+    assert traced == [] and lookups["served"] == lookups["asked"], lookups
+    assert same_bits(third_units.init(), jax.jit(other.init)()), "seed 1's own initial state"
+    assert not np.array_equal(np.asarray(third[2]), np.asarray(first[2])), "another seed, another generation"
 
 
 def test_a_unit_called_inside_a_trace_is_traced_into_it(cache):

@@ -49,8 +49,8 @@ def ablated_policy(params, obs, key):
 # compiles nothing. Where a program cache is configured (the CLI configures one), a program's lowered form is
 # stored there too, so a warm `evoctl eval` or `report` skips tracing the episode.
 _PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-# The training seed is traced into the initial state only: every seed of a config shares its evaluation programs.
-_UNTRACED_BY_EVALUATION = ("seed", "seeds")
+# Evaluation scores one seed's state, whatever the number of seeds trained beside it (`program_key` drops the seed).
+_UNTRACED_BY_EVALUATION = ("seeds",)
 
 
 def _program(ec: EvoControl, what: str, rho: str, policy, make, batch: int | None = None):

@@ -21,11 +21,15 @@ class SeedBatch:
     ec: EvoControl
     seeds: tuple[int, ...]
 
-    def init(self) -> EvoState:
-        return jax.vmap(self.ec.init)(jnp.asarray(self.seeds, jnp.int32))
+    def init(self, seeds=None) -> EvoState:
+        """Every seed's initial state; `seeds` (an int32 array, traced or not) defaults to the batch's own."""
+        return jax.vmap(self.ec.init)(self._seeds(seeds))
 
-    def init_rho(self) -> EvoState:
-        return jax.vmap(self.ec.init_rho)(jnp.asarray(self.seeds, jnp.int32))
+    def init_rho(self, seeds=None) -> EvoState:
+        return jax.vmap(self.ec.init_rho)(self._seeds(seeds))
+
+    def _seeds(self, seeds):
+        return jnp.asarray(self.seeds if seeds is None else seeds, jnp.int32)
 
     def add_low_level(self, state: EvoState) -> EvoState:
         return jax.vmap(self.ec.add_low_level)(state)

@@ -211,6 +211,20 @@ class Chained:
                 self.second.compile_in_background(lambda: (jax.eval_shape(self.first.jitted, *abstract_args()),))]
 
 
+class WithArgs:
+    """`unit(*args)` as a call without arguments (the initial state from the run's seeds), compiled for `args`."""
+
+    def __init__(self, unit, *args):
+        self.unit, self.args = unit, args
+
+    def __call__(self):
+        return self.unit(*self.args)
+
+    def compile_in_background(self, abstract_args: Callable[[], tuple]):
+        """`unit`'s compiles for `args` (`abstract_args`, which gives no arguments, is not needed)."""
+        return self.unit.compile_in_background(lambda: self.args)
+
+
 class Composed:
     """`second(*args, first(*args))` as one unit of work, made of two compiled units that compile side by side and
     keep their own programs: for an input that is cheap to compute apart and costly to compile inside the unit

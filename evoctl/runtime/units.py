@@ -28,7 +28,7 @@ import numpy as np
 from evoctl.config import without_result_free
 from evoctl.learn.evocontrol import EvoControl, EvoState, evaluation_keys
 from evoctl.learn.seeds import SeedBatch
-from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Chained, Composed, Once
+from evoctl.runtime.compile import LOWERING, BackgroundCompiled, Chained, Composed, Once, WithArgs
 
 BETA, RHO = "beta", "rho"  # the populations: beta_NN's (EvoControl's ES phase), rho's (high_level: pgpe)
 # A chunk unit's arguments after the member indices, by population (`es_inputs` keys).
@@ -55,6 +55,11 @@ def program_key(ec: EvoControl, untraced: tuple[str, ...] = ()) -> str:
     data = ec.cfg.model_dump(mode="json")
     for key in ("service", "checkpoint", "eval", *untraced):
         data.pop(key)
+    # The training seeds are an input of the initial state's unit (`Units.init`), never a constant: only their count
+    # shapes a program, so every seed of a config finds the programs the first one stored.
+    data.pop("seed", None)
+    if data.get("seeds") is not None:
+        data["seeds"] = len(data["seeds"])
     bl = ec.bilevel
     data["bilevel"] = f"{type(bl).__module__}.{type(bl).__qualname__} unroll={bl.unroll}"
     return json.dumps(data, sort_keys=True)
@@ -65,11 +70,14 @@ class Units:
         self.ec = ec
         self.seeds = None if ec.cfg.seeds is None else tuple(ec.cfg.seeds)
         algo = ec if self.seeds is None else SeedBatch(ec, self.seeds)  # the same transitions, one or many seeds
-        self.state_shapes = Once(lambda: jax.eval_shape(algo.init))  # the state's structure, traced once
+        # The training seed(s), the initial state's input: one program serves every seed (`program_key`).
+        seeds = np.asarray(ec.cfg.seed if self.seeds is None else self.seeds, np.int32)
+        self.state_shapes = Once(lambda: jax.eval_shape(algo.init, seeds))  # the state's structure, traced once
         # rho's units run on the state without beta_NN's PPO state (low_level: ppo): the PGPE run's programs
-        self.init = self._rho_unit("init", algo.init_rho)
+        initial = self._rho_unit("init", algo.init_rho)
         if ec.low is not None:
-            self.init = Chained(self.init, self._unit("low_level_init", algo.add_low_level))
+            initial = Chained(initial, self._unit("low_level_init", algo.add_low_level))
+        self.init = WithArgs(initial, seeds)  # () -> the initial state
         self.ppo_episode_starts = self._rho_unit("ppo_episode_starts", algo.ppo_episode_starts)
         self.ppo_step = self._rho_unit("ppo_update", algo.ppo_update)
         self.ppo_update = _RhoOnly(Composed(self.ppo_episode_starts, self.ppo_step))  # (state) -> (state, metrics)
