@@ -57,25 +57,24 @@ def action_term(env, u: np.ndarray, weight: float) -> np.ndarray:
     return -weight * (brax_ctrl(env, u) ** 2).sum(-1)
 
 
-def brax_penalty(env, default, seed: int) -> tuple[np.ndarray, float]:
-    """(a random action in range, the action term of the reward brax's default env gives it on one step from a
-    reset): its control metric times `SuiteSpec.control_weight`."""
-    key_reset, key_action = jax.random.split(jax.random.PRNGKey(seed))
-    u = np.asarray(jax.random.uniform(key_action, (env.joints.n,), minval=jnp.asarray(env.joints.ctrl_low),
-                                      maxval=jnp.asarray(env.joints.ctrl_high)))
-    # Under jit: MJX's reset and step run eagerly are hundreds of one-op compiles each.
-    one_step = jax.jit(lambda k, a: default.step(default.reset(k), a).metrics[env.spec.control_metric])
-    return u, env.spec.control_weight * float(one_step(key_reset, jnp.asarray(u)))
-
-
 def control_weight(env) -> tuple[float, float]:
     """(w, check): the weight of -sum ctrl^2 in brax's default reward (a default `ctrl_cost_weight` that evoctl sets
     to 0, or a hard-coded weight: Pusher's 0.1, HumanoidStandup's 0.01), read off brax's default env at one random
     action, and |this script's action term - brax's| at a second action under that weight."""
     default = brax_default_env(env)
-    u, penalty = brax_penalty(env, default, 0)
+    # One compiled step from a reset (MJX's reset and step run eagerly are hundreds of one-op compiles each).
+    metric = jax.jit(lambda k, a: default.step(default.reset(k), a).metrics[env.spec.control_metric])
+
+    def brax_penalty(seed: int) -> tuple[np.ndarray, float]:
+        """A random action in range, and the action term brax's reward gives it: the metric x control_weight."""
+        key_reset, key_action = jax.random.split(jax.random.PRNGKey(seed))
+        u = np.asarray(jax.random.uniform(key_action, (env.joints.n,), minval=jnp.asarray(env.joints.ctrl_low),
+                                          maxval=jnp.asarray(env.joints.ctrl_high)))
+        return u, env.spec.control_weight * float(metric(key_reset, jnp.asarray(u)))
+
+    u, penalty = brax_penalty(0)
     weight = -penalty / float((brax_ctrl(env, u) ** 2).sum())
-    u, penalty = brax_penalty(env, default, 1)
+    u, penalty = brax_penalty(1)
     return weight, abs(float(action_term(env, u, weight)) - penalty)
 
 

@@ -19,17 +19,13 @@ from evoctl.learn.evocontrol import EvoControl, EvoState
 @dataclass(frozen=True, eq=False)
 class SeedBatch:
     ec: EvoControl
-    seeds: tuple[int, ...]
 
-    def init(self, seeds=None) -> EvoState:
-        """Every seed's initial state; `seeds` (an int32 array, traced or not) defaults to the batch's own."""
-        return jax.vmap(self.ec.init)(self._seeds(seeds))
+    def init(self, seeds: jax.Array) -> EvoState:
+        """Every seed's initial state; `seeds` (int32, one per seed) is an input, so one program serves any seeds."""
+        return jax.vmap(self.ec.init)(jnp.asarray(seeds, jnp.int32))
 
-    def init_rho(self, seeds=None) -> EvoState:
-        return jax.vmap(self.ec.init_rho)(self._seeds(seeds))
-
-    def _seeds(self, seeds):
-        return jnp.asarray(self.seeds if seeds is None else seeds, jnp.int32)
+    def init_rho(self, seeds: jax.Array) -> EvoState:
+        return jax.vmap(self.ec.init_rho)(jnp.asarray(seeds, jnp.int32))
 
     def add_low_level(self, state: EvoState) -> EvoState:
         return jax.vmap(self.ec.add_low_level)(state)

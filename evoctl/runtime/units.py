@@ -57,7 +57,7 @@ def program_key(ec: EvoControl, untraced: tuple[str, ...] = ()) -> str:
         data.pop(key)
     # The training seeds are an input of the initial state's unit (`Units.init`), never a constant: only their count
     # shapes a program, so every seed of a config finds the programs the first one stored.
-    data.pop("seed", None)
+    data.pop("seed")
     if data.get("seeds") is not None:
         data["seeds"] = len(data["seeds"])
     bl = ec.bilevel
@@ -69,7 +69,7 @@ class Units:
     def __init__(self, ec: EvoControl):
         self.ec = ec
         self.seeds = None if ec.cfg.seeds is None else tuple(ec.cfg.seeds)
-        algo = ec if self.seeds is None else SeedBatch(ec, self.seeds)  # the same transitions, one or many seeds
+        algo = ec if self.seeds is None else SeedBatch(ec)  # the same transitions, one or many seeds
         # The training seed(s), the initial state's input: one program serves every seed (`program_key`).
         seeds = np.asarray(ec.cfg.seed if self.seeds is None else self.seeds, np.int32)
         self.state_shapes = Once(lambda: jax.eval_shape(algo.init, seeds))  # the state's structure, traced once
