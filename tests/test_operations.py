@@ -62,12 +62,19 @@ def test_the_time_left_comes_from_environment_steps_at_each_kinds_rate():
     clock = Clock()
     e = Estimate(SCHEDULE, clock)
     e.start(SCHEDULE.progress(0, PPO_PHASE, 0, 1.0))
-    assert e.total == 12 * 1_000 + 6 * 50_000 and e.seconds_left() is None
+    assert e.total == 12 * 1_000 + 6 * 50_000 and e.seconds_left() is None and e.text() == "eta ?"
+    # Section 0's PPO done (alpha = 1: no generations): PPO measured, ES not yet, so the time left is a lower bound,
+    # the PPO updates left at PPO's rate, and not ES's steps at PPO's rate (which would say 308 s).
+    simulate(e.update, clock, until=lambda kind, info: kind == "ppo" and info["section"] == 0 and info["step"] == 4)
+    assert e.lower_bound and e.seconds_left() == pytest.approx(8 * 1_000 / 1_000) and e.text() == "eta >0:00:08"
+    clock = Clock()
+    e = Estimate(SCHEDULE, clock)
+    e.start(SCHEDULE.progress(0, PPO_PHASE, 0, 1.0))
     # Two generations of section 1 done: the first of each kind is not measured (it may wait for a compile).
     simulate(e.update, clock, until=lambda kind, info: kind == "es" and info["step"] == 2)
     assert e.steps == 8 * 1_000 + 2 * 50_000
     left_ppo, left_es = 4 * 1_000 / 1_000, 4 * 50_000 / 5_000  # section 2's updates; one + three generations
-    assert e.seconds_left() == pytest.approx(left_ppo + left_es)
+    assert e.seconds_left() == pytest.approx(left_ppo + left_es) and not e.lower_bound
     clock.t += 5.0  # in the middle of the next generation: the estimate counts down
     assert e.seconds_left() == pytest.approx(left_ppo + left_es - 5.0)
 

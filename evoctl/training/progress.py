@@ -3,7 +3,9 @@
 
 Both estimate the time left from environment steps, not units: an ES generation simulates many times the steps of a
 PPO update, so each kind of unit has its own measured rate, and the time left is each kind's remaining steps at its
-rate. The training loop calls a reporter once a unit with the unit's progress (`Run.train`'s `progress(info)`); that
+rate. Until both kinds are measured the estimate is a lower bound, shown `eta >0:02:50`: one kind's rate says little
+about the other's (on a GPU at the paper's sizes a PPO update's env steps ran 6-12x slower than a generation's on
+Pusher and Walker2d, so ES steps at PPO's rate made a 30-minute run's first estimate nearly 3 hours). The training loop calls a reporter once a unit with the unit's progress (`Run.train`'s `progress(info)`); that
 call only updates a few numbers (and prints a line when one is due), so it costs the loop nothing it would notice.
 """
 
@@ -20,7 +22,8 @@ from evoctl.learn.schedule import DONE, PHASE_OF_NAME, Schedule
 class Estimate:
     """Environment steps done, and the seconds left, from the units' progress reports. A unit's time counts toward
     the rate of its kind (PPO or ES), except the first of each kind (it may have waited for its program to compile);
-    units that simulate nothing (phase changes, section ends) count toward neither."""
+    units that simulate nothing (phase changes, section ends) count toward neither. While a kind with steps left has
+    no rate yet, the seconds left are the measured kinds' alone: a lower bound (`lower_bound`)."""
 
     def __init__(self, schedule: Schedule, clock: Callable[[], float] = time.monotonic):
         self.schedule, self.clock = schedule, clock
@@ -30,7 +33,8 @@ class Estimate:
         self._seconds, self._steps = [0.0, 0.0], [0, 0]  # measured per kind: PPO, ES
         self._seen = [False, False]  # a unit of the kind has run (the first is not measured)
         self._last: float | None = None  # when the newest report came
-        self._left: tuple[float, float] | None = None  # (when, seconds left then): one object, read by other threads
+        # (when, seconds left then, a lower bound?): one object, read by other threads
+        self._left: tuple[float, float, bool] | None = None
 
     @property
     def steps(self) -> int:
@@ -40,7 +44,7 @@ class Estimate:
         """Where the run stands before its first unit (no time measured yet)."""
         self.done = self.schedule.env_steps_split(info["section"], PHASE_OF_NAME[info["phase"]], info["step"])
         if self.steps >= self.total:
-            self._left = (self.clock(), 0.0)
+            self._left = (self.clock(), 0.0, False)
 
     def update(self, info: dict) -> None:
         now = self.clock()
@@ -53,18 +57,20 @@ class Estimate:
                 self._seen[kind] = True
         self.done, self._last = done, now
         left = self._seconds_left()
-        self._left = None if left is None else (now, left)
+        self._left = None if left is None else (now, *left)
 
-    def _seconds_left(self) -> float | None:
-        measured = [(t, n) for t, n in zip(self._seconds, self._steps) if n > 0 and t > 0]
-        if not measured:
-            return 0.0 if self.steps >= self.total else None
-        overall = sum(n for _, n in measured) / sum(t for t, _ in measured)  # a kind not measured yet: this rate
-        left = 0.0
+    def _seconds_left(self) -> tuple[float, bool] | None:
+        """(seconds, a lower bound?), or None where only kinds not measured yet have steps left."""
+        left, bound = 0.0, False
         for kind in (0, 1):
-            rate = self._steps[kind] / self._seconds[kind] if self._steps[kind] and self._seconds[kind] else overall
-            left += max(self.totals[kind] - self.done[kind], 0) / rate
-        return left
+            remaining = max(self.totals[kind] - self.done[kind], 0)
+            if self._steps[kind] and self._seconds[kind]:
+                left += remaining * self._seconds[kind] / self._steps[kind]
+            elif remaining:
+                bound = True
+        if bound and left == 0.0:
+            return None
+        return left, bound
 
     def seconds_left(self, now: float | None = None) -> float | None:
         """The estimate of the newest report, less the time since (None: nothing measured yet)."""
@@ -73,6 +79,16 @@ class Estimate:
             return None
         now = self.clock() if now is None else now
         return max(at[1] - (now - at[0]), 0.0)
+
+    @property
+    def lower_bound(self) -> bool:
+        """The seconds left leave out a kind of unit not measured yet."""
+        at = self._left
+        return at is not None and at[2]
+
+    def text(self, now: float | None = None) -> str:
+        """`eta 0:29:32`, `eta >0:02:50` (a lower bound) or `eta ?`."""
+        return f"eta {'>' if self.lower_bound else ''}{clock_text(self.seconds_left(now))}"
 
 
 def clock_text(seconds: float | None) -> str:
@@ -161,7 +177,7 @@ class StatusLines:
         percent = 100.0 * e.steps / e.total if e.total else 100.0
         parts = [where_text(self.schedule, self.info), self.figures.text(),
                  f"env steps {count_text(e.steps)}/{count_text(e.total)} ({percent:.0f}%)",
-                 f"elapsed {clock_text(now - self.began)}", f"eta {clock_text(e.seconds_left(now))}"]
+                 f"elapsed {clock_text(now - self.began)}", e.text(now)]
         return " | ".join(p for p in parts if p)
 
     def _print(self) -> None:
@@ -201,7 +217,7 @@ class Bar:
 
         class Left(ProgressColumn):
             def render(self, task):
-                return Text(f"eta {clock_text(estimate.seconds_left())}", style="progress.remaining")
+                return Text(estimate.text(), style="progress.remaining")
 
         total = self.estimate.total
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=24),
