@@ -93,6 +93,9 @@ def test_status_lines_every_n_seconds_and_at_each_section_end():
     ends = [line for line in printed if " ppo 0/4 " in line or " done " in line]
     assert [line.split(" | ")[0] for line in ends] == ["section 2/3 ppo 0/4 alpha 0.667", "section 3/3 ppo 0/4 alpha "
                                                        "0.333", "section 3/3 done alpha 0.333"]
+    # Section 0 (alpha = 1) ends with PPO measured and ES not: a lower bound, its 8 PPO updates left; after section
+    # 1's generations both are measured and the estimate is no bound.
+    assert ends[0].endswith("eta >0:00:08") and " eta >" not in ends[1], ends
     assert len(printed) > len(ends)  # and lines every 30 s between them (the run takes 72 s)
     last = printed[-1]
     assert "env steps 312.00k/312.00k (100%)" in last and "eta 0:00:00" in last

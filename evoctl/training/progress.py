@@ -5,8 +5,10 @@ Both estimate the time left from environment steps, not units: an ES generation 
 PPO update, so each kind of unit has its own measured rate, and the time left is each kind's remaining steps at its
 rate. Until both kinds are measured the estimate is a lower bound, shown `eta >0:02:50`: one kind's rate says little
 about the other's (on a GPU at the paper's sizes a PPO update's env steps ran 6-12x slower than a generation's on
-Pusher and Walker2d, so ES steps at PPO's rate made a 30-minute run's first estimate nearly 3 hours). The training loop calls a reporter once a unit with the unit's progress (`Run.train`'s `progress(info)`); that
-call only updates a few numbers (and prints a line when one is due), so it costs the loop nothing it would notice.
+Pusher and Walker2d, so ES steps at PPO's rate made a 30-minute run's first estimate nearly 3 hours).
+
+The training loop calls a reporter once a unit with the unit's progress (`Run.train`'s `progress(info)`); that call
+only updates a few numbers (and prints a line when one is due), so it costs the loop nothing it would notice.
 """
 
 from __future__ import annotations
